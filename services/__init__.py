@@ -1,0 +1,1 @@
+"""flexhil services: one package each, a pure ``core/`` plus a thin Zenoh ``service.py`` shell."""

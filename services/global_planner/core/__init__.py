@@ -1,0 +1,1 @@
+"""Pure core of the `global_planner` service: numpy in, numpy out; no I/O libraries."""

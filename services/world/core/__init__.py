@@ -1,0 +1,1 @@
+"""Pure core of the `world` service: numpy in, numpy out; no I/O libraries."""

@@ -1,0 +1,68 @@
+"""Shared pytest fixtures: free loopback ports, a Zenoh router on loopback, process cleanup."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def free_port(kind: str = "tcp") -> int:
+    """A port the OS says is free on 127.0.0.1 right now (``kind`` tcp or udp)."""
+    family = socket.SOCK_STREAM if kind == "tcp" else socket.SOCK_DGRAM
+    with socket.socket(socket.AF_INET, family) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture
+def tcp_port() -> int:
+    return free_port("tcp")
+
+
+@pytest.fixture
+def udp_port() -> int:
+    return free_port("udp")
+
+
+@pytest.fixture
+def zenoh_endpoint() -> str:
+    """A fresh ``tcp/127.0.0.1:<port>`` endpoint string for one test."""
+    return f"tcp/127.0.0.1:{free_port('tcp')}"
+
+
+@pytest.fixture
+def procs() -> Iterator[list[subprocess.Popen]]:
+    """Processes a test starts; every one is terminated (then killed) at teardown."""
+    started: list[subprocess.Popen] = []
+    yield started
+    for p in started:
+        if p.poll() is None:
+            p.terminate()
+    for p in started:
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(timeout=5)
+
+
+def flexhil_cmd(*args: str) -> list[str]:
+    """Command line running the ``flexhil`` CLI of this checkout with this interpreter."""
+    return [sys.executable, "-m", "services.cli", *args]
+
+
+@pytest.fixture
+def env() -> dict[str, str]:
+    """Environment for child processes: this checkout importable, unbuffered output."""
+    e = dict(os.environ)
+    e["PYTHONPATH"] = str(REPO) + os.pathsep + e.get("PYTHONPATH", "")
+    e["PYTHONUNBUFFERED"] = "1"
+    return e
