@@ -1,0 +1,117 @@
+"""Running a service: profile, logging, bus, clock, signals, and a clean shutdown."""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import threading
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from pydantic import BaseModel
+
+from common.bus import Bus
+from common.clock import Clock, make_clock
+from common.config import Profile, ZenohConfig, load_profile
+
+log = logging.getLogger(__name__)
+
+LOG_FORMAT = "%(asctime)s %(levelname)-7s %(name)s: %(message)s"
+
+
+def setup_logging(level: str | int = "INFO") -> None:
+    """Configure root logging once (stderr), level from argument or ``FLEXHIL_LOG_LEVEL``."""
+    level = os.environ.get("FLEXHIL_LOG_LEVEL", level)
+    if isinstance(level, str):
+        level = level.upper()
+    logging.basicConfig(level=level, format=LOG_FORMAT)
+    logging.getLogger().setLevel(level)
+
+
+@dataclass
+class ServiceContext:
+    """Everything a service body needs; handed to ``services/<svc>/service.py: run(ctx)``."""
+
+    name: str
+    profile: Profile
+    params: BaseModel
+    bus: Bus
+    clock: Clock
+    stop: threading.Event
+    vehicle: str
+    overrides: dict[str, Any] = field(default_factory=dict)
+
+
+def zenoh_with_overrides(
+    base: ZenohConfig, mode: str | None = None, connect: Sequence[str] | None = None,
+    listen: Sequence[str] | None = None,
+) -> ZenohConfig:
+    """The profile's Zenoh settings with CLI flags on top (validated)."""
+    data = base.model_dump()
+    if mode:
+        data["mode"] = mode
+    if connect:
+        data["connect"] = list(connect)
+    if listen:
+        data["listen"] = list(listen)
+    return ZenohConfig.model_validate(data)
+
+
+def install_stop_signals(stop: threading.Event) -> None:
+    """SIGINT and SIGTERM set ``stop`` (main thread only; elsewhere a no-op)."""
+    if threading.current_thread() is not threading.main_thread():
+        return
+
+    def _handler(signum: int, _frame: Any) -> None:
+        log.info("signal %s: stopping", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGINT, _handler)
+    signal.signal(signal.SIGTERM, _handler)
+
+
+def run_service(
+    name: str,
+    body: Callable[[ServiceContext], None],
+    profile: str = "sim",
+    vehicle: str | None = None,
+    mode: str | None = None,
+    connect: Sequence[str] | None = None,
+    listen: Sequence[str] | None = None,
+    sets: Sequence[str] = (),
+    overrides: dict[str, Any] | None = None,
+    stop: threading.Event | None = None,
+) -> None:
+    """Load the profile, open the bus, run ``body(ctx)`` until stopped, close everything.
+
+    ``overrides`` are service-specific CLI values (e.g. ``{"speed": 4.0}``), merged into the
+    service's params where the names match and otherwise left for the body in ``ctx.overrides``.
+    """
+    prof = load_profile(profile, sets=sets)
+    raw_params = dict(prof.service(name).params)
+    extra = dict(overrides or {})
+    model = type(prof.params_for(name))
+    for k in list(extra):
+        if k in getattr(model, "model_fields", {}) and extra[k] is not None:
+            raw_params[k] = extra.pop(k)
+    if raw_params != prof.service(name).params:
+        entry = prof.service(name).model_copy(update={"params": raw_params})
+        prof = prof.model_copy(update={"services": {**prof.services, name: entry}})
+    params = prof.params_for(name)
+    zcfg = zenoh_with_overrides(prof.zenoh, mode, connect, listen)
+    veh = vehicle or prof.vehicle
+    stop = stop or threading.Event()
+    install_stop_signals(stop)
+    with Bus(zcfg, vehicle=veh, service=name) as bus:
+        clock = make_clock(prof, bus)
+        ctx = ServiceContext(name=name, profile=prof, params=params, bus=bus, clock=clock,
+                             stop=stop, vehicle=veh, overrides=extra)
+        log.info("%s up: profile=%s vehicle=%s zenoh=%s %s", name, prof.name, veh, zcfg.mode,
+                 zcfg.connect or zcfg.listen)
+        try:
+            body(ctx)
+        finally:
+            stop.set()
+            log.info("%s down", name)

@@ -1,0 +1,23 @@
+# Fig. 1(e): no simulation at all: real sensors, SLAM pose; mocap only for evaluation.
+name: autonomous
+description: fully autonomous, real sensors and SLAM; mocap (if present) for evaluation only
+vehicle: uav1
+pose_source: estimate
+clock: wall
+seed: 0
+zenoh:
+  mode: client
+  connect: [tcp/127.0.0.1:7447]
+hosts:
+  ground: {address: 127.0.0.1}
+  onboard: {address: 127.0.0.1}
+mission:
+  autostart: false
+services:
+  mocap: {host: ground, enabled: false}
+  slam: {host: onboard}
+  mapper: {host: ground}
+  explorer: {host: ground}
+  global_planner: {host: ground}
+  local_planner: {host: ground}
+  onboard: {host: onboard}

@@ -1,0 +1,21 @@
+# Fig. 1(b): as sim, but navigation uses the SLAM estimate; the simulator's truth stays for evaluation.
+name: sim-slam
+description: simulated vehicle, LIDAR and IMU; pose from SLAM
+vehicle: uav1
+pose_source: estimate
+clock: sim
+seed: 0
+zenoh:
+  mode: client
+  connect: [tcp/127.0.0.1:7447]
+hosts:
+  ground: {address: 127.0.0.1}
+  onboard: {address: 127.0.0.1}
+services:
+  world: {host: ground}
+  slam: {host: ground}
+  mapper: {host: ground}
+  explorer: {host: ground}
+  global_planner: {host: ground}
+  local_planner: {host: ground}
+  onboard: {host: onboard}

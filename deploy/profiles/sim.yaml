@@ -1,0 +1,24 @@
+# Fig. 1(a): simulated UAV in a simulated forest; navigation uses the simulator's true pose.
+name: sim
+description: simulated vehicle and LIDAR in the 20x20 m forest, pose from the simulator
+vehicle: uav1
+pose_source: truth
+clock: sim
+seed: 0
+zenoh:
+  mode: client
+  connect: [tcp/127.0.0.1:7447]
+hosts:
+  ground: {address: 127.0.0.1, description: ground station}
+  onboard: {address: 127.0.0.1, description: onboard computer (same machine in sim)}
+mission:
+  autostart: true
+  takeoff_altitude_m: 1.5
+  max_duration_s: 900
+services:
+  world: {host: ground}
+  mapper: {host: ground}
+  explorer: {host: ground}
+  global_planner: {host: ground}
+  local_planner: {host: ground}
+  onboard: {host: onboard}
