@@ -106,6 +106,9 @@ def _unit_quat(q: tuple[float, float, float, float]) -> tuple[float, float, floa
             f"quaternion (x, y, z, w)={tuple(round(c, 6) for c in q)} is not unit length "
             f"(|q|={n:.6f}, tolerance {QUAT_TOLERANCE})"
         )
+    if abs(n - 1.0) < 1e-9:
+        # Already unit: leave the bits alone so encode/decode round trips are exact.
+        return (float(q[0]), float(q[1]), float(q[2]), float(q[3]))
     return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
 
 

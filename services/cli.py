@@ -66,7 +66,7 @@ def _mount_services() -> None:
             sub = mod.app
         except ModuleNotFoundError as exc:
             if exc.name and exc.name.startswith(f"services.{name}"):
-                sub = _not_built(name, "no services/%s/cli.py" % name)
+                sub = _not_built(name, f"no services/{name}/cli.py")
             else:
                 sub = _not_built(name, f"missing dependency {exc.name}")
         except (ImportError, AttributeError) as exc:
