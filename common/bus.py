@@ -284,6 +284,25 @@ class Bus:
         self._entities.append(sub)
         return sub
 
+    def subscribe_raw(self, callback: Callable[[str, bytes], None], pattern: str = "**") -> Any:
+        """Call ``callback(topic, payload)`` for every sample under ``flexhil/<vehicle>/``.
+
+        For tools (supervisor rates, recorders) that look at traffic without decoding it all.
+        """
+        prefix = f"{keys.PREFIX}/{self.vehicle}/"
+
+        def _on_sample(sample: zenoh.Sample) -> None:
+            k = str(sample.key_expr)
+            try:
+                callback(k[len(prefix):] if k.startswith(prefix) else k,
+                         sample.payload.to_bytes())
+            except Exception:
+                log.exception("raw handler for %s failed", k)
+
+        sub = self.session.declare_subscriber(prefix + pattern, _on_sample)
+        self._entities.append(sub)
+        return sub
+
     # ------------------------------------------------------------------ query
 
     def queryable(self, topic: str, handler: Callable[[str], Message]) -> Any:

@@ -149,26 +149,26 @@ def router(
 
 
 def _mount_optional(module: str, name: str, help_text: str) -> None:
+    """Mount ``module``'s typer ``app`` (or its function ``name``) as ``flexhil <name>``."""
     try:
         mod = importlib.import_module(module)
     except ModuleNotFoundError as exc:
         if exc.name and exc.name.startswith(module.rsplit(".", 1)[0]):
             return
         raise
+    fn = getattr(mod, name, None)
+    if callable(fn) and not isinstance(fn, typer.Typer):
+        app.command(name, help=help_text)(fn)
+        return
     sub = getattr(mod, "app", None)
     if isinstance(sub, typer.Typer):
         app.add_typer(sub, name=name, help=help_text)
-    else:
-        for cmd_name in ("up", "demo"):
-            fn = getattr(mod, cmd_name, None)
-            if fn is not None and name == cmd_name:
-                app.command(cmd_name, help=help_text)(fn)
 
 
 _mount_services()
 _mount_optional("services.deploy.cli", "deploy", "Deploy the onboard service to a vehicle.")
 _mount_optional("services.supervisor.cli", "up", "Start a profile's services and supervise them.")
-_mount_optional("services.supervisor.demo", "demo", "Run the main job: explore a forest in sim.")
+_mount_optional("services.supervisor.cli", "demo", "Run the main job: explore a forest in sim.")
 
 
 def main() -> None:

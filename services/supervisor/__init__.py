@@ -1,0 +1,1 @@
+"""Process supervisor (`flexhil up`) and the main job (`flexhil demo`)."""

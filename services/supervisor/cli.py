@@ -1,0 +1,184 @@
+"""CLI of the supervisor: ``flexhil up`` and ``flexhil demo``."""
+
+from __future__ import annotations
+
+import json
+import socket
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.live import Live
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from common.cli import LogLevelOpt, ProfileOpt, SetOpt, fail
+from common.errors import ConfigError, FlexhilError
+from common.runtime import install_stop_signals, setup_logging
+from services.supervisor.mission import MissionResult, run_mission
+from services.supervisor.recorder import Recorder
+from services.supervisor.supervisor import REPO_ROOT, Supervisor
+
+console = Console(soft_wrap=True)
+
+RouterOpt = Annotated[str | None, typer.Option(
+    "--router", help="endpoint of the in-process Zenoh router (default: the profile's first "
+    "connect endpoint, else a free loopback port)")]
+RunDirOpt = Annotated[Path | None, typer.Option("--run-dir", help="output directory")]
+SpeedOpt = Annotated[float | None, typer.Option(
+    "--speed", help="sim profiles: run the world K times faster than real time")]
+
+
+class StatusTableUI:
+    """Live status table of ``flexhil up``: service, alive, rates, restarts, last error."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.live = Live(console=console, refresh_per_second=2) if enabled else None
+        if self.live:
+            self.live.start()
+
+    def update(self, sup: Supervisor, rec: Recorder) -> None:
+        if not self.live:
+            return
+        t = Table(title=f"flexhil up — profile {sup.profile.name}, mission: "
+                        f"{sup.mission.last_state or '-'}, coverage "
+                        f"{sup.mission.coverage * 100:.1f} %")
+        for col in ("service", "alive", "rates (Hz)", "restarts", "last error"):
+            t.add_column(col)
+        for row in sup.status():
+            alive = "[green]yes[/]" if row.alive else ("[yellow]starting[/]" if row.running
+                                                        else "[red]no[/]")
+            rates = ", ".join(f"{k} {v:.0f}" for k, v in row.rates.items()) or "-"
+            t.add_row(row.service, alive, rates, str(row.restarts), row.last_error or "")
+        self.live.update(t)
+
+    def close(self) -> None:
+        if self.live:
+            self.live.stop()
+
+
+class ProgressUI:
+    """Progress bar of ``flexhil demo``: coverage, sim time, real-time factor."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.progress = Progress(
+            TextColumn("[bold]exploring"), BarColumn(), TextColumn("{task.percentage:>5.1f} %"),
+            TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=console,
+            disable=not enabled,
+        )
+        self.task = self.progress.add_task("coverage", total=100.0, info="starting services")
+        self.t0 = time.monotonic()
+        self.progress.start()
+
+    def update(self, sup: Supervisor, rec: Recorder) -> None:
+        wall = time.monotonic() - self.t0
+        sim = rec.rec.sim_time_s
+        info = (f"sim {sim:6.1f} s, RTF {sim / wall if wall > 0 else 0:4.1f}x, "
+                f"{sup.mission.last_state or 'starting'}")
+        self.progress.update(self.task, completed=sup.mission.coverage * 100, info=info)
+
+    def close(self) -> None:
+        self.progress.stop()
+
+
+def _free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def _router_for(profile: Supervisor | None, router: str | None, prof_connect: list[str]) -> str:
+    if router:
+        return router
+    for ep in prof_connect:
+        if "127.0.0.1" in ep or "localhost" in ep:
+            return ep
+    return _free_endpoint()
+
+
+def _run(profile: str, sets: list[str], router: str | None, run_dir: Path | None,
+         speed: float | None, until: str, max_wall_s: float, ui_kind: str, log_level: str
+         ) -> MissionResult:
+    from common.config import load_profile
+
+    setup_logging(log_level)
+    prof = load_profile(profile, sets=sets)
+    stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
+    out = Path(run_dir or REPO_ROOT / "runs" / f"{stamp}-{prof.name}")
+    extra: dict[str, list[str]] = {}
+    if speed is not None and "world" in prof.enabled_services():
+        extra["world"] = ["--speed", str(speed)]
+    sup = Supervisor(profile, router_listen=_router_for(None, router, prof.zenoh.connect),
+                     run_dir=out, sets=sets, extra_args=extra)
+    install_stop_signals(sup.stop)
+    interactive = console.is_terminal
+    ui = (StatusTableUI(interactive) if ui_kind == "table" else ProgressUI(True))
+    return run_mission(sup, out, ui=ui, max_wall_s=max_wall_s, until=until)
+
+
+def up(
+    profile: ProfileOpt = "sim",
+    sets: SetOpt = None,
+    router: RouterOpt = None,
+    run_dir: RunDirOpt = None,
+    speed: SpeedOpt = None,
+    until: Annotated[str, typer.Option(
+        "--until", help="'landed': stop when the mission is over; 'forever': until Ctrl-C")]
+        = "forever",
+    max_wall_s: Annotated[float, typer.Option("--max-wall-s", help="wall-time limit")] = 86400.0,
+    log_level: LogLevelOpt = "WARNING",
+) -> None:
+    """Start a profile's services (and a Zenoh router), supervise them, drive the mission."""
+    if until not in ("landed", "forever"):
+        fail("--until must be 'landed' or 'forever'", 2)
+    try:
+        res = _run(profile, sets or [], router, run_dir, speed, until, max_wall_s, "table",
+                   log_level)
+    except ConfigError as exc:
+        fail(str(exc), 2)
+        return
+    except FlexhilError as exc:
+        fail(str(exc), 1)
+        return
+    console.print(f"mission {res.outcome}; run files in {res.run_dir}")
+    console.print_json(json.dumps({k: res.summary[k] for k in (
+        "coverage", "flight_time_s", "path_length_m", "collisions", "wall_time_s")
+        if k in res.summary}))
+
+
+def demo(
+    profile: ProfileOpt = "sim",
+    sets: SetOpt = None,
+    router: RouterOpt = None,
+    run_dir: RunDirOpt = None,
+    speed: SpeedOpt = 4.0,
+    max_wall_s: Annotated[float, typer.Option("--max-wall-s", help="wall-time limit")] = 600.0,
+    log_level: LogLevelOpt = "WARNING",
+) -> None:
+    """The main job: explore the forest until done and landed; write runs/<timestamp>/."""
+    from services.supervisor.report import report_from_run
+
+    try:
+        res = _run(profile, sets or [], router, run_dir, speed, "landed", max_wall_s,
+                   "progress", log_level)
+    except ConfigError as exc:
+        fail(str(exc), 2)
+        return
+    except FlexhilError as exc:
+        fail(str(exc), 1)
+        return
+    from common.config import load_profile
+
+    png = report_from_run(res.run_dir, load_profile(profile, sets=sets or []), res.snapshot,
+                          res.summary)
+    s = res.summary
+    console.print(f"[bold]mission {res.outcome}[/]: coverage {s.get('coverage', 0) * 100:.1f} %, "
+                  f"flight {s.get('flight_time_s', 0):.0f} s, path "
+                  f"{s.get('path_length_m', 0):.1f} m, collisions {s.get('collisions', 0)}, "
+                  f"wall {s.get('wall_time_s', 0):.0f} s")
+    console.print(f"run files: {res.run_dir} (report: {png})")
+    if res.outcome != "complete":
+        raise typer.Exit(1)

@@ -1,0 +1,1 @@
+"""Pure parts of the supervisor: restart backoff, message rates, mission outcome, coverage."""

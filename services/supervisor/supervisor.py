@@ -1,0 +1,333 @@
+"""``flexhil up``: start a profile's services as processes around a Zenoh router and keep them.
+
+The supervisor runs the router in-process (the Python session in router mode), starts every
+enabled service of the profile as ``python -m services.cli <svc> --profile P --mode client
+--connect <router>``, watches their liveliness tokens and traffic, restarts a service that dies
+(exponential backoff), optionally drives the mission (takeoff, then start, once everything is
+alive), and shuts everything down on Ctrl-C, SIGTERM, or when the mission is over.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from common.bus import Bus, Router
+from common.codec import decode
+from common.config import Profile, ZenohConfig, load_profile
+from common.errors import DecodeError, SupervisorError
+from common.messages import ExploreStatus, MissionCmd, OnboardState
+from services.supervisor.core.policy import Backoff, MissionTracker, RateMeter
+
+log = logging.getLogger(__name__)
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+#: Start order: producers before consumers, the vehicle side last.
+START_ORDER = ("labsim", "world", "mocap", "slam", "mapper", "explorer", "global_planner",
+               "local_planner", "onboard")
+
+
+@dataclass
+class Child:
+    """One supervised service process."""
+
+    name: str
+    argv: list[str]
+    log_path: Path
+    proc: subprocess.Popen[bytes] | None = None
+    backoff: Backoff = field(default_factory=Backoff)
+    restart_at: float | None = None
+    restarts: int = 0
+    alive: bool = False
+    last_error: str = ""
+    exit_codes: list[int] = field(default_factory=list)
+    _log_pos: int = 0
+
+    def running(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def scan_log(self) -> None:
+        """Remember the last error-looking line the service wrote."""
+        try:
+            with self.log_path.open("rb") as f:
+                f.seek(self._log_pos)
+                chunk = f.read()
+                self._log_pos = f.tell()
+        except OSError:
+            return
+        for line in chunk.decode(errors="replace").splitlines():
+            if " ERROR " in line or " CRITICAL " in line or line.startswith(("error:", "Trace")):
+                self.last_error = line.strip()[-160:]
+
+
+@dataclass
+class Status:
+    """A row of the live status table."""
+
+    service: str
+    running: bool
+    alive: bool
+    restarts: int
+    rates: dict[str, float]
+    last_error: str
+
+
+class Supervisor:
+    """Start, watch, restart and stop a profile's services.
+
+    Parameters
+    ----------
+    profile
+        Profile name or path.
+    router_listen
+        Endpoint the in-process router listens on; services connect to it.
+    run_dir
+        Where service logs go (``<run_dir>/logs/<service>.log``).
+    sets
+        ``--set`` overrides passed to every service.
+    extra_args
+        Extra CLI arguments per service (e.g. ``{"world": ["--speed", "4"]}``).
+    services
+        Subset of the profile's enabled services to run (default: all enabled).
+    drive_mission
+        Send takeoff/start once all services are alive (default: the profile's
+        ``mission.autostart``).
+    """
+
+    def __init__(
+        self,
+        profile: str,
+        router_listen: str = "tcp/127.0.0.1:7447",
+        run_dir: Path | None = None,
+        sets: Sequence[str] = (),
+        extra_args: dict[str, list[str]] | None = None,
+        services: Sequence[str] | None = None,
+        drive_mission: bool | None = None,
+        start_timeout_s: float = 60.0,
+        env: dict[str, str] | None = None,
+    ) -> None:
+        self.profile: Profile = load_profile(profile, sets=sets)
+        self.profile_arg = profile
+        self.sets = list(sets)
+        self.router_listen = router_listen
+        self.run_dir = Path(run_dir or REPO_ROOT / "runs" / "up")
+        self.extra_args = extra_args or {}
+        enabled = self.profile.enabled_services()
+        if services is not None:
+            unknown = set(services) - set(enabled)
+            if unknown:
+                raise SupervisorError(f"services {sorted(unknown)} are not enabled in "
+                                      f"profile {self.profile.name}")
+            enabled = [s for s in enabled if s in services]
+        self.names = [s for s in START_ORDER if s in enabled]
+        self.drive_mission = (self.profile.mission.autostart if drive_mission is None
+                              else drive_mission)
+        self.start_timeout_s = start_timeout_s
+        self.env = dict(env or os.environ)
+        self.env["PYTHONPATH"] = str(REPO_ROOT) + os.pathsep + self.env.get("PYTHONPATH", "")
+        self.env.setdefault("PYTHONUNBUFFERED", "1")
+        self.children: dict[str, Child] = {}
+        self.rates: dict[str, RateMeter] = {}
+        self.mission = MissionTracker()
+        self.stop = threading.Event()
+        self.bus: Bus | None = None
+        self._router: Router | None = None
+        self._lock = threading.Lock()
+        self.listeners: list[Callable[[str, bytes], None]] = []
+        self.mission_started = False
+        self.outcome = ""
+
+    # ------------------------------------------------------------------ processes
+
+    def _argv(self, name: str) -> list[str]:
+        argv = [sys.executable, "-m", "services.cli", name, "--profile", self.profile_arg,
+                "--mode", "client", "--connect", self.router_listen]
+        for s in self.sets:
+            argv += ["--set", s]
+        return argv + list(self.extra_args.get(name, []))
+
+    def _spawn(self, child: Child) -> None:
+        child.log_path.parent.mkdir(parents=True, exist_ok=True)
+        logf = child.log_path.open("ab")
+        try:
+            child.proc = subprocess.Popen(child.argv, stdout=logf, stderr=subprocess.STDOUT,
+                                          cwd=REPO_ROOT, env=self.env,
+                                          start_new_session=True)
+        finally:
+            logf.close()
+        child.backoff.started(time.monotonic())
+        child.restart_at = None
+        log.info("started %s (pid %d)", child.name, child.proc.pid)
+
+    def start(self) -> None:
+        """Open the router and the supervisor's bus, then start every service."""
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self._router = Router([self.router_listen])
+        self._router.__enter__()
+        self.bus = Bus(ZenohConfig(mode="client", connect=[self.router_listen]),
+                       vehicle=self.profile.vehicle, service="supervisor")
+        self.bus.open()
+        self.bus.on_liveliness(self._on_liveliness)
+        self.bus.subscribe_raw(self._on_traffic)
+        for name in self.names:
+            child = Child(name, self._argv(name), self.run_dir / "logs" / f"{name}.log")
+            self.children[name] = child
+            self._spawn(child)
+
+    def _on_liveliness(self, service: str, alive: bool) -> None:
+        with self._lock:
+            if service in self.children:
+                self.children[service].alive = alive
+
+    def _on_traffic(self, topic: str, payload: bytes) -> None:
+        now = time.monotonic()
+        with self._lock:
+            self.rates.setdefault(topic, RateMeter()).tick(now)
+        if topic == "onboard/state":
+            try:
+                st = decode(payload, OnboardState)
+                self.mission.on_state(st.state, st.reason)
+            except DecodeError:
+                pass
+        elif topic == "explore/status":
+            try:
+                es = decode(payload, ExploreStatus)
+                self.mission.on_status(es.coverage, es.done)
+            except DecodeError:
+                pass
+        for fn in self.listeners:
+            try:
+                fn(topic, payload)
+            except Exception:
+                log.exception("traffic listener failed")
+
+    def wait_all_alive(self, timeout_s: float | None = None) -> bool:
+        """Wait until every service's liveliness token is up (or the deadline)."""
+        deadline = time.monotonic() + (timeout_s or self.start_timeout_s)
+        while time.monotonic() < deadline and not self.stop.is_set():
+            self.poll()
+            with self._lock:
+                if all(c.alive for c in self.children.values()):
+                    return True
+            time.sleep(0.1)
+        return False
+
+    def poll(self) -> None:
+        """Reap dead services and restart them when their backoff has passed."""
+        now = time.monotonic()
+        for child in self.children.values():
+            child.scan_log()
+            if child.proc is not None and child.proc.poll() is not None and \
+                    child.restart_at is None:
+                code = child.proc.returncode
+                child.exit_codes.append(code)
+                child.alive = False
+                if self.stop.is_set():
+                    continue
+                delay = child.backoff.next_delay(now)
+                child.restart_at = now + delay
+                child.last_error = child.last_error or f"exited with status {code}"
+                log.warning("%s exited with status %s; restarting in %.1f s", child.name, code,
+                            delay)
+            if child.restart_at is not None and now >= child.restart_at and \
+                    not self.stop.is_set():
+                child.restarts += 1
+                self._spawn(child)
+
+    # ------------------------------------------------------------------ mission
+
+    def send(self, command: str, altitude_m: float | None = None) -> None:
+        """Publish a mission command (takeoff, start, land, abort)."""
+        assert self.bus is not None
+        self.bus.publish("mission/cmd", MissionCmd(stamp=time.time(), command=command,
+                                                   altitude_m=altitude_m, origin="supervisor"))
+        log.info("mission command: %s", command)
+
+    def start_mission(self, timeout_s: float = 60.0) -> bool:
+        """Take off, wait for HOVER, then start waypoint flight."""
+        alt = self.profile.mission.takeoff_altitude_m
+        deadline = time.monotonic() + timeout_s
+        next_send = 0.0
+        # Repeat the takeoff command until the state machine reacts: a command sent before the
+        # onboard has subscribed would otherwise be lost.
+        while time.monotonic() < deadline and not self.stop.is_set():
+            if self.mission.last_state in ("HOVER", "FLIGHT"):
+                break
+            if self.mission.last_state in ("DISARMED", "LANDED", "") and \
+                    time.monotonic() >= next_send:
+                self.send("takeoff", alt)
+                next_send = time.monotonic() + 3.0
+            self.poll()
+            time.sleep(0.1)
+        else:
+            return False
+        self.send("start")
+        self.mission_started = True
+        return True
+
+    def status(self) -> list[Status]:
+        now = time.monotonic()
+        with self._lock:
+            rates = {t: m.rate_hz(now) for t, m in self.rates.items()}
+            rows = []
+            for c in self.children.values():
+                rows.append(Status(c.name, c.running(), c.alive, c.restarts,
+                                   _rates_of(c.name, rates), c.last_error))
+        return rows
+
+    # ------------------------------------------------------------------ shutdown
+
+    def shutdown(self, grace_s: float = 10.0) -> None:
+        """SIGTERM every service (vehicle side first), then SIGKILL stragglers; close the bus."""
+        self.stop.set()
+        for name in reversed(self.names):
+            child = self.children.get(name)
+            if child and child.running():
+                assert child.proc is not None
+                try:
+                    os.killpg(child.proc.pid, signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+        deadline = time.monotonic() + grace_s
+        for child in self.children.values():
+            if child.proc is None:
+                continue
+            try:
+                child.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                log.warning("%s ignored SIGTERM; killing", child.name)
+                try:
+                    os.killpg(child.proc.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                child.proc.wait(timeout=5)
+        if self.bus is not None:
+            self.bus.close()
+        if self._router is not None:
+            self._router.__exit__(None, None, None)
+
+
+# What each service publishes, for the status table's rate column.
+_PRODUCES = {
+    "world": ("clock", "pose/truth", "scan", "imu"),
+    "mocap": ("pose/mocap",),
+    "labsim": (),
+    "mapper": ("map/update",),
+    "explorer": ("explore/goal", "explore/status"),
+    "global_planner": ("path/global", "explore/unreachable"),
+    "local_planner": ("path/local",),
+    "onboard": ("onboard/state",),
+    "slam": ("pose/estimate",),
+}
+
+
+def _rates_of(service: str, rates: dict[str, float]) -> dict[str, float]:
+    return {t: rates[t] for t in _PRODUCES.get(service, ()) if rates.get(t)}
