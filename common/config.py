@@ -36,7 +36,8 @@ PROFILE_DIR = Path(os.environ.get("FLEXHIL_PROFILE_DIR", REPO_ROOT / "deploy" / 
 PROFILES: tuple[str, ...] = ("sim", "sim-slam", "hil", "hil-slam", "autonomous")
 ENV_PREFIX = "FLEXHIL_"
 # Variables that configure tooling, not the profile.
-_ENV_RESERVED = {"FLEXHIL_PROFILE_DIR", "FLEXHIL_LOG_LEVEL", "FLEXHIL_RUNS_DIR"}
+_ENV_RESERVED = {"FLEXHIL_PROFILE_DIR", "FLEXHIL_LOG_LEVEL", "FLEXHIL_RUNS_DIR", "FLEXHIL_PROFILE",
+                 "FLEXHIL_VENV", "FLEXHIL_VEHICLE_NAME"}
 
 Host = Literal["ground", "onboard", "lab"]
 

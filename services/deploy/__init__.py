@@ -1,0 +1,1 @@
+"""Deployment of flexhil services to an onboard computer (``flexhil deploy onboard``)."""

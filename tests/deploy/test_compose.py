@@ -1,0 +1,154 @@
+"""docker-compose.yml: valid for the compose client, commands exist in the CLI, profiles match.
+
+This machine has the compose client but no Docker engine, so the image is not built here; the
+checks are what can be verified without one: compose's own validation, every container command
+against the real ``flexhil`` CLI, compose profiles against ``deploy/profiles/*.yaml``, and the
+Dockerfile's inputs.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from common.config import load_profile
+from common.keys import SERVICES
+
+REPO = Path(__file__).resolve().parents[2]
+COMPOSE = REPO / "docker-compose.yml"
+ROUTER = "zenoh-router"
+# Services that speak UDP to lab hardware (NatNet multicast, MAVLink) need the host network.
+HOST_NETWORK = {"world", "mocap", "labsim", "onboard"}
+
+
+def _compose() -> dict:
+    return yaml.safe_load(COMPOSE.read_text())
+
+
+def _compose_client() -> list[str] | None:
+    docker = shutil.which("docker")
+    if docker:
+        r = subprocess.run([docker, "compose", "version"], capture_output=True, timeout=30,
+                           check=False)
+        if r.returncode == 0:
+            return [docker, "compose"]
+    legacy = shutil.which("docker-compose")
+    return [legacy] if legacy else None
+
+
+def _env() -> dict[str, str]:
+    e = {k: v for k, v in os.environ.items() if not k.startswith("FLEXHIL_")}
+    e["PYTHONPATH"] = str(REPO) + os.pathsep + e.get("PYTHONPATH", "")
+    return e
+
+
+def _profile_names() -> list[str]:
+    return sorted(p.stem for p in (REPO / "deploy" / "profiles").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("profile", [None, *_profile_names()])
+def test_compose_client_validates(profile: str | None, tmp_path: Path) -> None:
+    client = _compose_client()
+    if client is None:
+        pytest.skip("no compose client (docker compose / docker-compose): "
+                    "run .ci/install-system-deps.sh")
+    args = [*client, "-f", str(COMPOSE), "--project-directory", str(REPO)]
+    env = _env()
+    if profile:
+        args += ["--profile", profile]
+        env["FLEXHIL_PROFILE"] = profile
+    r = subprocess.run([*args, "config"], capture_output=True, text=True, timeout=60,
+                       env=env, check=False)
+    assert r.returncode == 0, r.stderr
+    resolved = yaml.safe_load(r.stdout)
+    if profile:
+        # The variable reached every command.
+        for name, svc in resolved["services"].items():
+            if name != ROUTER:
+                cmd = svc["command"]
+                assert cmd[cmd.index("--profile") + 1] == profile, name
+
+
+def test_every_command_exists_in_the_cli() -> None:
+    services = _compose()["services"]
+    assert ROUTER in services
+    cli_exists = (REPO / "services" / "cli.py").is_file()
+    procs = {}
+    for name, svc in services.items():
+        cmd = svc["command"]
+        sub = cmd[0]
+        if name == ROUTER:
+            assert sub == "router"
+        else:
+            assert sub == name, f"container {name} runs {sub}"
+            assert sub in SERVICES, f"{sub} is not a flexhil service"
+        if cli_exists:
+            procs[name] = subprocess.Popen(
+                [sys.executable, "-m", "services.cli", sub, "--help"], cwd=REPO, env=_env(),
+                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                stdin=subprocess.DEVNULL,
+            )
+    for name, p in procs.items():
+        out, _ = p.communicate(timeout=120)
+        assert p.returncode == 0, f"flexhil {services[name]['command'][0]} --help: {out}"
+        # The options the containers pass must be options of that command.
+        for opt in (o for o in services[name]["command"] if o.startswith("--")):
+            assert opt in out, f"{name}: {opt} is not an option of the CLI\n{out}"
+
+
+def test_compose_profiles_match_deploy_profiles() -> None:
+    services = _compose()["services"]
+    names = _profile_names()
+    assert set(names) >= {"sim", "sim-slam", "hil", "hil-slam", "autonomous"}
+    compose_profiles = {p for s in services.values() for p in s.get("profiles", [])}
+    assert compose_profiles == set(names), "a compose profile has no deploy/profiles/*.yaml"
+    assert "profiles" not in services[ROUTER], "the router must run in every configuration"
+    for prof_name in names:
+        enabled = set(load_profile(prof_name).enabled_services())
+        in_compose = {n for n, s in services.items() if prof_name in s.get("profiles", [])}
+        assert in_compose == enabled, (
+            f"profile {prof_name}: compose runs {sorted(in_compose)}, "
+            f"deploy/profiles/{prof_name}.yaml enables {sorted(enabled)}"
+        )
+
+
+def test_service_containers_share_runs_router_and_network_rules() -> None:
+    services = _compose()["services"]
+    router = services[ROUTER]
+    assert "7447:7447" in [str(p) for p in router["ports"]]
+    assert "tcp/0.0.0.0:7447" in router["command"]
+    for name, svc in services.items():
+        assert svc["build"]["dockerfile"] == "deploy/Dockerfile"
+        assert svc["image"] == "flexhil:latest"
+        if name == ROUTER:
+            continue
+        cmd = svc["command"]
+        assert cmd[cmd.index("--connect") + 1] == "tcp/zenoh-router:7447"
+        assert cmd[cmd.index("--mode") + 1] == "client"
+        assert re.fullmatch(r"\$\{FLEXHIL_PROFILE(:-\w+)?\}", cmd[cmd.index("--profile") + 1])
+        assert any(str(v).startswith("./runs:") for v in svc["volumes"]), name
+        if name in HOST_NETWORK:
+            assert svc.get("network_mode") == "host", name
+            # Host-network containers reach the router through its published port.
+            assert "zenoh-router:127.0.0.1" in svc["extra_hosts"]
+        else:
+            assert "network_mode" not in svc, name
+
+
+def test_dockerfile_inputs_exist() -> None:
+    text = (REPO / "deploy" / "Dockerfile").read_text()
+    froms = re.findall(r"^FROM\s+(\S+)", text, flags=re.M)
+    assert froms and all(f == "python:3.11-slim" for f in froms)
+    assert '".[ground]"' in text and '"flexhil[ground]"' in text
+    for line in re.findall(r"^COPY\s+(?!--from)(.+)$", text, flags=re.M):
+        *sources, _dest = line.split()
+        for src in sources:
+            assert (REPO / src).exists(), f"Dockerfile copies {src}, which is not in the repo"
+    assert re.search(r'^ENTRYPOINT \["flexhil"\]', text, flags=re.M)
