@@ -18,7 +18,9 @@ mission:
 services:
   labsim: {host: lab}
   mocap: {host: ground}
-  world: {host: ground}
+  world:
+    host: ground
+    params: {scene: lab-pillars}
   slam: {host: ground}
   mapper: {host: ground}
   explorer: {host: ground}

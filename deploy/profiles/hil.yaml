@@ -21,7 +21,9 @@ mission:
 services:
   labsim: {host: lab}
   mocap: {host: ground}
-  world: {host: ground}
+  world:
+    host: ground
+    params: {scene: lab-pillars}
   mapper: {host: ground}
   explorer: {host: ground}
   global_planner: {host: ground}

@@ -1,0 +1,958 @@
+"""Quadrotor rigid-body dynamics and PX4-like cascaded controllers (pure numpy).
+
+Frames: world ENU (x east, y north, z up), body FLU (x forward, y left, z up), quaternions
+``(x, y, z, w)`` rotating body vectors into the world frame.  Rotor ``i`` sits in the body x-y
+plane at ``arm_length_m`` and angle ``theta_i``; '+' layout: 0, 90, 180, 270 deg (Pelican),
+'x' layout: 45, 135, 225, 315 deg; spin directions alternate (+1: counter-clockwise seen from
+above, whose reaction torque on the body is about -z).
+
+The controller is PX4's cascade, reduced to its essentials:
+position (P) -> velocity (PID) -> acceleration -> thrust vector (tilt and thrust limits,
+vertical priority) -> attitude (quaternion P) -> body rates (PID) -> torques -> mixer
+(roll/pitch before yaw priority) -> rotor speeds.  Everything is deterministic: same inputs,
+same outputs.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numba import njit
+
+from services.world.vehicle_params import ControlParams, DynamicsParams
+
+GroundFn = Callable[[float, float], float]
+
+_EZ = np.array([0.0, 0.0, 1.0])
+
+
+# --------------------------------------------------------------------------- quaternion helpers
+
+
+def quat_normalize(q: np.ndarray) -> np.ndarray:
+    """Unit quaternion ``(x, y, z, w)`` with ``w >= 0``; identity if ``q`` is degenerate."""
+    q = np.asarray(q, dtype=float)
+    n = float(np.linalg.norm(q))
+    if not math.isfinite(n) or n < 1e-12:
+        return np.array([0.0, 0.0, 0.0, 1.0])
+    q = q / n
+    return -q if q[3] < 0.0 else q
+
+
+def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product ``a * b`` of two ``(x, y, z, w)`` quaternions."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return np.array(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ]
+    )
+
+
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product of two (3,) vectors (np.cross costs ~20 us of generic-axis overhead)."""
+    return np.array(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
+
+
+def norm3(a: np.ndarray) -> float:
+    """Euclidean norm of a (3,) vector."""
+    return math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+
+
+def quat_conj(q: np.ndarray) -> np.ndarray:
+    """Conjugate (inverse of a unit quaternion)."""
+    return np.array([-q[0], -q[1], -q[2], q[3]])
+
+
+def quat_to_rot(q: np.ndarray) -> np.ndarray:
+    """Rotation matrix (3, 3) of a unit ``(x, y, z, w)`` quaternion (body -> world)."""
+    x, y, z, w = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def rot_to_quat(R: np.ndarray) -> np.ndarray:
+    """Unit ``(x, y, z, w)`` quaternion of a rotation matrix (3, 3) (Shepperd's method)."""
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    if tr > 0.0:
+        s = math.sqrt(tr + 1.0) * 2.0
+        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, 0.25 * s]
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2]) * 2.0
+        q = [0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s, (R[2, 1] - R[1, 2]) / s]
+    elif R[1, 1] > R[2, 2]:
+        s = math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2]) * 2.0
+        q = [(R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s, (R[0, 2] - R[2, 0]) / s]
+    else:
+        s = math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1]) * 2.0
+        q = [(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s, (R[1, 0] - R[0, 1]) / s]
+    return quat_normalize(np.array(q))
+
+
+def quat_from_yaw(yaw_rad: float) -> np.ndarray:
+    """Quaternion of a pure rotation about world z (ENU yaw, 0 = facing east)."""
+    return np.array([0.0, 0.0, math.sin(yaw_rad / 2.0), math.cos(yaw_rad / 2.0)])
+
+
+def quat_from_euler(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
+    """Quaternion from intrinsic Z-Y-X (yaw, then pitch, then roll) angles, FLU/ENU."""
+    cr, sr = math.cos(roll_rad / 2), math.sin(roll_rad / 2)
+    cp, sp = math.cos(pitch_rad / 2), math.sin(pitch_rad / 2)
+    cy, sy = math.cos(yaw_rad / 2), math.sin(yaw_rad / 2)
+    return quat_normalize(
+        np.array(
+            [
+                sr * cp * cy - cr * sp * sy,
+                cr * sp * cy + sr * cp * sy,
+                cr * cp * sy - sr * sp * cy,
+                cr * cp * cy + sr * sp * sy,
+            ]
+        )
+    )
+
+
+def yaw_of(q: np.ndarray) -> float:
+    """Heading (rad, ENU: 0 east, counter-clockwise positive) of the body x axis."""
+    x, y, z, w = q
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def wrap_pi(a: float) -> float:
+    """Angle wrapped to [-pi, pi)."""
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+# --------------------------------------------------------------------------- compiled kernels
+#
+# The hot path (controller + integrator at ~250 Hz) is a handful of numba kernels on packed
+# float64 vectors; the classes below only pack and unpack.  Numba compiles them on first use
+# (cached on disk next to this file).  Layouts:
+#
+#   X   (17,) rigid-body state: position 0:3, velocity 3:6, quaternion xyzw 6:10, body rates
+#             10:13, rotor speeds 13:17
+#   AUX (4,)  specific force (body) 0:3, on_ground 3
+#   S   (27,) controller memory: velocity integral 0:3, rate integral 3:6, previous rates 6:9,
+#             previous velocity 9:12, has-previous 12, yaw hold 13, has-yaw-hold 14, outputs:
+#             thrust 15, velocity setpoint 16:19, rate setpoint 19:22, attitude setpoint 22:26,
+#             has-previous-rates 26
+#   SP  (18,) setpoint: kind 0 (0 off, 1 idle, 2 trajectory, 3 attitude), position 1:4,
+#             velocity 4:7, acceleration 7:10, yaw 10, yaw rate 11, speed limit xy 12,
+#             attitude xyzw 13:17 (NaN: none), thrust fraction 17
+#   P   dynamics parameters (see _pack_dynamics), C control parameters (see _pack_control)
+
+_NJ = {"cache": True, "nogil": True}
+
+(P_MASS, P_G, P_IXX, P_IYY, P_IZZ, P_KF, P_WMAX, P_WMIN, P_TAU) = range(9)
+(P_DLX, P_DLY, P_DLZ, P_DQ, P_DANG, P_EULER, P_FRICTION, P_FMIN, P_FMAX) = range(9, 18)
+N_P = 18
+(C_KP_XY, C_KP_Z, C_VP_XY, C_VI_XY, C_VD_XY, C_VP_Z, C_VI_Z, C_VD_Z) = range(8)
+(C_VMAX_XY, C_VUP, C_VDN, C_AMAX_XY, C_TILT, C_TMIN, C_TMAX) = range(8, 15)
+(C_ATT_RP, C_ATT_Y, C_RMAX_RP, C_RMAX_Y, C_RP_RP, C_RI_RP, C_RD_RP, C_RP_Y, C_RI_Y) = range(15, 24)
+C_ILIM = 24
+N_C = 25
+KIND_OFF, KIND_IDLE, KIND_TRAJECTORY, KIND_ATTITUDE = 0, 1, 2, 3
+
+
+@njit(**_NJ)
+def _k_qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    out = np.empty(4)
+    out[0] = a[3] * b[0] + a[0] * b[3] + a[1] * b[2] - a[2] * b[1]
+    out[1] = a[3] * b[1] - a[0] * b[2] + a[1] * b[3] + a[2] * b[0]
+    out[2] = a[3] * b[2] + a[0] * b[1] - a[1] * b[0] + a[2] * b[3]
+    out[3] = a[3] * b[3] - a[0] * b[0] - a[1] * b[1] - a[2] * b[2]
+    return out
+
+
+@njit(**_NJ)
+def _k_rot(q: np.ndarray) -> np.ndarray:
+    x, y, z, w = q[0], q[1], q[2], q[3]
+    R = np.empty((3, 3))
+    R[0, 0] = 1 - 2 * (y * y + z * z)
+    R[0, 1] = 2 * (x * y - z * w)
+    R[0, 2] = 2 * (x * z + y * w)
+    R[1, 0] = 2 * (x * y + z * w)
+    R[1, 1] = 1 - 2 * (x * x + z * z)
+    R[1, 2] = 2 * (y * z - x * w)
+    R[2, 0] = 2 * (x * z - y * w)
+    R[2, 1] = 2 * (y * z + x * w)
+    R[2, 2] = 1 - 2 * (x * x + y * y)
+    return R
+
+
+@njit(**_NJ)
+def _k_qnorm(q: np.ndarray) -> np.ndarray:
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    out = np.empty(4)
+    if not (n > 1e-12) or not math.isfinite(n):
+        out[:] = 0.0
+        out[3] = 1.0
+        return out
+    s = 1.0 / n if q[3] >= 0.0 else -1.0 / n
+    for i in range(4):
+        out[i] = q[i] * s
+    return out
+
+
+@njit(**_NJ)
+def _k_r2q(R: np.ndarray) -> np.ndarray:
+    q = np.empty(4)
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    if tr > 0.0:
+        s = math.sqrt(tr + 1.0) * 2.0
+        q[0] = (R[2, 1] - R[1, 2]) / s
+        q[1] = (R[0, 2] - R[2, 0]) / s
+        q[2] = (R[1, 0] - R[0, 1]) / s
+        q[3] = 0.25 * s
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2]) * 2.0
+        q[0] = 0.25 * s
+        q[1] = (R[0, 1] + R[1, 0]) / s
+        q[2] = (R[0, 2] + R[2, 0]) / s
+        q[3] = (R[2, 1] - R[1, 2]) / s
+    elif R[1, 1] > R[2, 2]:
+        s = math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2]) * 2.0
+        q[0] = (R[0, 1] + R[1, 0]) / s
+        q[1] = 0.25 * s
+        q[2] = (R[1, 2] + R[2, 1]) / s
+        q[3] = (R[0, 2] - R[2, 0]) / s
+    else:
+        s = math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1]) * 2.0
+        q[0] = (R[0, 2] + R[2, 0]) / s
+        q[1] = (R[1, 2] + R[2, 1]) / s
+        q[2] = 0.25 * s
+        q[3] = (R[1, 0] - R[0, 1]) / s
+    return _k_qnorm(q)
+
+
+@njit(**_NJ)
+def _k_yaw(q: np.ndarray) -> float:
+    return math.atan2(2.0 * (q[3] * q[2] + q[0] * q[1]), 1.0 - 2.0 * (q[1] * q[1] + q[2] * q[2]))
+
+
+@njit(**_NJ)
+def _k_wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@njit(**_NJ)
+def _k_clip(x: float, lo: float, hi: float) -> float:
+    return lo if x < lo else (hi if x > hi else x)
+
+
+@njit(**_NJ)
+def _k_deriv(
+    v: np.ndarray, q: np.ndarray, w: np.ndarray, wrench: np.ndarray, P: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Accelerations: linear (world), quaternion rate, angular (body)."""
+    R = _k_rot(q)
+    speed = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    m = P[P_MASS]
+    acc = np.empty(3)
+    for i in range(3):
+        drag = -P[P_DLX + i] * v[i] - P[P_DQ] * speed * v[i]
+        acc[i] = (R[i, 2] * wrench[0] + drag) / m
+    acc[2] -= P[P_G]
+    J0, J1, J2 = P[P_IXX], P[P_IYY], P[P_IZZ]
+    # tau - w x (J w) - damping
+    jw0, jw1, jw2 = J0 * w[0], J1 * w[1], J2 * w[2]
+    c0 = w[1] * jw2 - w[2] * jw1
+    c1 = w[2] * jw0 - w[0] * jw2
+    c2 = w[0] * jw1 - w[1] * jw0
+    dw = np.empty(3)
+    dw[0] = (wrench[1] - c0 - P[P_DANG] * w[0]) / J0
+    dw[1] = (wrench[2] - c1 - P[P_DANG] * w[1]) / J1
+    dw[2] = (wrench[3] - c2 - P[P_DANG] * w[2]) / J2
+    wq = np.empty(4)
+    wq[0], wq[1], wq[2], wq[3] = w[0], w[1], w[2], 0.0
+    dq = 0.5 * _k_qmul(q, wq)
+    return acc, dq, dw
+
+
+@njit(**_NJ)
+def _k_dyn_step(
+    X: np.ndarray,
+    AUX: np.ndarray,
+    cmd: np.ndarray,
+    A: np.ndarray,
+    P: np.ndarray,
+    dt: float,
+    ground_z: float,
+) -> None:
+    """Advance X by dt with rotor speed commands cmd (4,); writes X and AUX in place."""
+    wmax = P[P_WMAX]
+    alpha = 1.0 - math.exp(-dt / P[P_TAU])
+    forces = np.empty(4)
+    for i in range(4):
+        c = cmd[i]
+        if not math.isfinite(c):
+            c = 0.0
+        c = _k_clip(c, 0.0, wmax)
+        X[13 + i] += alpha * (c - X[13 + i])
+        forces[i] = P[P_KF] * X[13 + i] * X[13 + i]
+    wrench = A @ forces
+    x = X[0:3].copy()
+    v = X[3:6].copy()
+    q = X[6:10].copy()
+    w = X[10:13].copy()
+    v0 = v.copy()
+    if P[P_EULER] == 0.0:
+        a1, q1, w1 = _k_deriv(v, q, w, wrench, P)
+        v2 = v + 0.5 * dt * a1
+        a2, q2, w2 = _k_deriv(v2, q + 0.5 * dt * q1, w + 0.5 * dt * w1, wrench, P)
+        v3 = v + 0.5 * dt * a2
+        a3, q3, w3 = _k_deriv(v3, q + 0.5 * dt * q2, w + 0.5 * dt * w2, wrench, P)
+        v4 = v + dt * a3
+        a4, q4, w4 = _k_deriv(v4, q + dt * q3, w + dt * w3, wrench, P)
+        x = x + dt / 6.0 * (v + 2 * v2 + 2 * v3 + v4)
+        v = v + dt / 6.0 * (a1 + 2 * a2 + 2 * a3 + a4)
+        q = q + dt / 6.0 * (q1 + 2 * q2 + 2 * q3 + q4)
+        w = w + dt / 6.0 * (w1 + 2 * w2 + 2 * w3 + w4)
+    else:
+        a1, _q1, w1 = _k_deriv(v, q, w, wrench, P)
+        v = v + dt * a1
+        w = w + dt * w1
+        x = x + dt * v
+        wq = np.empty(4)
+        wq[0], wq[1], wq[2], wq[3] = w[0], w[1], w[2], 0.0
+        q = q + dt * 0.5 * _k_qmul(q, wq)
+    q = _k_qnorm(q)
+    # Ground contact.
+    if x[2] > ground_z + 1e-3:
+        AUX[3] = 0.0
+    else:
+        AUX[3] = 1.0
+        if x[2] < ground_z:
+            x[2] = ground_z
+        if v[2] < 0.0:
+            v[2] = 0.0
+        R = _k_rot(q)
+        lift = wrench[0] * R[2, 2]
+        if P[P_FRICTION] != 0.0 and lift < P[P_MASS] * P[P_G]:
+            # Resting on its legs: static friction holds it level and still.
+            v[:] = 0.0
+            w[:] = 0.0
+            yaw = _k_yaw(q)
+            q[0], q[1], q[2], q[3] = 0.0, 0.0, math.sin(yaw / 2.0), math.cos(yaw / 2.0)
+    X[0:3] = x
+    X[3:6] = v
+    X[6:10] = q
+    X[10:13] = w
+    R = _k_rot(q)
+    f = (v - v0) / dt
+    f[2] += P[P_G]
+    AUX[0:3] = R.T @ f
+
+
+@njit(**_NJ)
+def _k_mix(thrust: float, tau: np.ndarray, Ainv: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """Rotor thrusts (4,) N for collective thrust and torques (3,), within [lo, hi]."""
+    f = np.empty(4)
+    rp = np.empty(4)
+    yaw = np.empty(4)
+    for i in range(4):
+        rp[i] = Ainv[i, 1] * tau[0] + Ainv[i, 2] * tau[1]
+        yaw[i] = Ainv[i, 3] * tau[2]
+    spread = rp.max() - rp.min()
+    if spread > hi - lo:
+        rp *= (hi - lo) / spread
+    for i in range(4):
+        f[i] = Ainv[i, 0] * thrust + rp[i]
+    if f.max() > hi:
+        f -= f.max() - hi
+    if f.min() < lo:
+        f += lo - f.min()
+    k = 1.0
+    for i in range(4):
+        if yaw[i] > 1e-12:
+            k = min(k, (hi - f[i]) / yaw[i])
+        elif yaw[i] < -1e-12:
+            k = min(k, (lo - f[i]) / yaw[i])
+    k = max(0.0, k)
+    for i in range(4):
+        f[i] = _k_clip(f[i] + k * yaw[i], lo, hi)
+    return f
+
+
+@njit(**_NJ)
+def _k_control(
+    X: np.ndarray,
+    AUX: np.ndarray,
+    S: np.ndarray,
+    SP: np.ndarray,
+    C: np.ndarray,
+    P: np.ndarray,
+    Ainv: np.ndarray,
+    dt: float,
+) -> np.ndarray:
+    """Rotor speed commands (4,) rad/s; updates the controller memory S in place."""
+    kind = int(SP[0])
+    cmd = np.zeros(4)
+    if kind in (KIND_OFF, KIND_IDLE):
+        S[:] = 0.0
+        S[25] = 1.0  # identity attitude setpoint
+        if kind == KIND_IDLE:
+            cmd[:] = P[P_WMIN]
+        return cmd
+    m, g = P[P_MASS], P[P_G]
+    t_full = 4.0 * P[P_FMAX]
+    pos = X[0:3]
+    vel = X[3:6]
+    q = X[6:10]
+    w = X[10:13]
+    yaw = _k_yaw(q)
+    q_sp = np.empty(4)
+    if kind == KIND_ATTITUDE:
+        if math.isfinite(SP[13]):
+            q_sp = _k_qnorm(SP[13:17].copy())
+        else:
+            q_sp[0], q_sp[1], q_sp[2], q_sp[3] = 0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)
+        frac = SP[17] if math.isfinite(SP[17]) else 0.0
+        thrust = _k_clip(frac, 0.0, 1.0) * t_full
+        yaw_ff = SP[11] if math.isfinite(SP[11]) else 0.0
+        S[14] = 0.0
+    else:
+        # Position -> velocity setpoint (NaN axes not position-controlled).
+        vel_sp = np.empty(3)
+        for i in range(3):
+            vf = SP[4 + i]
+            vel_sp[i] = vf if math.isfinite(vf) else 0.0
+            ps = SP[1 + i]
+            if math.isfinite(ps):
+                kp = C[C_KP_Z] if i == 2 else C[C_KP_XY]
+                vel_sp[i] += kp * (ps - pos[i])
+        lim = C[C_VMAX_XY]
+        if math.isfinite(SP[12]):
+            lim = min(lim, max(0.0, SP[12]))
+        hn = math.hypot(vel_sp[0], vel_sp[1])
+        if hn > lim:
+            vel_sp[0] *= lim / hn
+            vel_sp[1] *= lim / hn
+        vel_sp[2] = _k_clip(vel_sp[2], -C[C_VDN], C[C_VUP])
+        S[16:19] = vel_sp
+        # Velocity PID -> acceleration.
+        acc = np.empty(3)
+        err = vel_sp - vel
+        for i in range(3):
+            if i == 2:
+                kp, kd = C[C_VP_Z], C[C_VD_Z]
+            else:
+                kp, kd = C[C_VP_XY], C[C_VD_XY]
+            vdot = (vel[i] - S[9 + i]) / dt if S[12] != 0.0 else 0.0
+            aff = SP[7 + i] if math.isfinite(SP[7 + i]) else 0.0
+            acc[i] = kp * err[i] + S[i] - kd * vdot + aff
+        S[9:12] = vel
+        S[12] = 1.0
+        an = math.hypot(acc[0], acc[1])
+        sat_xy = an > C[C_AMAX_XY]
+        if sat_xy:
+            acc[0] *= C[C_AMAX_XY] / an
+            acc[1] *= C[C_AMAX_XY] / an
+        # Thrust vector: tilt and thrust limits, vertical first.
+        t_min = C[C_TMIN] * t_full
+        t_max = C[C_TMAX] * t_full
+        fz = m * (acc[2] + g)
+        sat_z = fz < t_min or fz > t_max
+        fz = _k_clip(fz, t_min, t_max)
+        fx, fy = m * acc[0], m * acc[1]
+        max_xy = min(fz * math.tan(C[C_TILT]), math.sqrt(max(t_max * t_max - fz * fz, 0.0)))
+        fxy = math.hypot(fx, fy)
+        if fxy > max_xy:
+            fx *= max_xy / fxy
+            fy *= max_xy / fxy
+            sat_xy = True
+        thrust = math.sqrt(fx * fx + fy * fy + fz * fz)
+        # Anti-windup: integrate only unsaturated axes.
+        ilim = C[C_ILIM]
+        for i in range(3):
+            if (i < 2 and sat_xy) or (i == 2 and sat_z):
+                continue
+            ki = C[C_VI_Z] if i == 2 else C[C_VI_XY]
+            S[i] = _k_clip(S[i] + ki * err[i] * dt, -ilim, ilim)
+        # Heading: given, or held (integrating the yaw rate feed-forward).
+        yaw_rate = SP[11] if math.isfinite(SP[11]) else 0.0
+        if math.isfinite(SP[10]):
+            yaw_sp = SP[10]
+            S[14] = 0.0
+            yaw_ff = 0.0
+        else:
+            if S[14] == 0.0:
+                S[13] = yaw
+                S[14] = 1.0
+            S[13] = _k_wrap(S[13] + yaw_rate * dt)
+            yaw_sp = S[13]
+            yaw_ff = yaw_rate
+        zb = np.empty(3)
+        zb[0], zb[1], zb[2] = fx / thrust, fy / thrust, fz / thrust
+        xc0, xc1 = math.cos(yaw_sp), math.sin(yaw_sp)
+        # y_b = z_b x x_c, x_b = y_b x z_b
+        yb0 = -zb[2] * xc1
+        yb1 = zb[2] * xc0
+        yb2 = zb[0] * xc1 - zb[1] * xc0
+        n = math.sqrt(yb0 * yb0 + yb1 * yb1 + yb2 * yb2)
+        yb0, yb1, yb2 = yb0 / n, yb1 / n, yb2 / n
+        Rd = np.empty((3, 3))
+        Rd[0, 0] = yb1 * zb[2] - yb2 * zb[1]
+        Rd[1, 0] = yb2 * zb[0] - yb0 * zb[2]
+        Rd[2, 0] = yb0 * zb[1] - yb1 * zb[0]
+        Rd[0, 1], Rd[1, 1], Rd[2, 1] = yb0, yb1, yb2
+        Rd[0, 2], Rd[1, 2], Rd[2, 2] = zb[0], zb[1], zb[2]
+        q_sp = _k_r2q(Rd)
+    S[15] = thrust
+    S[22:26] = q_sp
+    # Attitude (quaternion P) -> body rates.
+    qc = np.empty(4)
+    qc[0], qc[1], qc[2], qc[3] = -q[0], -q[1], -q[2], q[3]
+    qe = _k_qmul(qc, q_sp)
+    if qe[3] < 0.0:
+        qe = -qe
+    R = _k_rot(q)
+    rate_sp = np.empty(3)
+    rate_sp[0] = 2.0 * C[C_ATT_RP] * qe[0] + R[2, 0] * yaw_ff
+    rate_sp[1] = 2.0 * C[C_ATT_RP] * qe[1] + R[2, 1] * yaw_ff
+    rate_sp[2] = 2.0 * C[C_ATT_Y] * qe[2] + R[2, 2] * yaw_ff
+    rate_sp[0] = _k_clip(rate_sp[0], -C[C_RMAX_RP], C[C_RMAX_RP])
+    rate_sp[1] = _k_clip(rate_sp[1], -C[C_RMAX_RP], C[C_RMAX_RP])
+    rate_sp[2] = _k_clip(rate_sp[2], -C[C_RMAX_Y], C[C_RMAX_Y])
+    S[19:22] = rate_sp
+    # Rate PID -> torques (inertia-scaled, gyroscopic term compensated).
+    tau = np.empty(3)
+    J = P[P_IXX : P_IZZ + 1]
+    jw0, jw1, jw2 = J[0] * w[0], J[1] * w[1], J[2] * w[2]
+    gyro0 = w[1] * jw2 - w[2] * jw1
+    gyro1 = w[2] * jw0 - w[0] * jw2
+    gyro2 = w[0] * jw1 - w[1] * jw0
+    for i in range(3):
+        if i == 2:
+            kp, ki, kd = C[C_RP_Y], C[C_RI_Y], 0.0
+        else:
+            kp, ki, kd = C[C_RP_RP], C[C_RI_RP], C[C_RD_RP]
+        e = rate_sp[i] - w[i]
+        wdot = (w[i] - S[6 + i]) / dt if S[26] != 0.0 else 0.0
+        S[3 + i] = _k_clip(S[3 + i] + ki * e * dt, -5.0, 5.0)
+        tau[i] = J[i] * (kp * e + S[3 + i] - kd * wdot)
+    tau[0] += gyro0
+    tau[1] += gyro1
+    tau[2] += gyro2
+    S[6:9] = w
+    S[26] = 1.0
+    f = _k_mix(thrust, tau, Ainv, P[P_FMIN], P[P_FMAX])
+    for i in range(4):
+        cmd[i] = math.sqrt(max(f[i], 0.0) / P[P_KF])
+    return cmd
+
+
+@njit(**_NJ)
+def _k_substeps(
+    n: int,
+    dt: float,
+    X: np.ndarray,
+    AUX: np.ndarray,
+    S: np.ndarray,
+    SP: np.ndarray,
+    C: np.ndarray,
+    P: np.ndarray,
+    A: np.ndarray,
+    Ainv: np.ndarray,
+    ground_z: float,
+) -> None:
+    for _ in range(n):
+        cmd = _k_control(X, AUX, S, SP, C, P, Ainv, dt)
+        _k_dyn_step(X, AUX, cmd, A, P, dt, ground_z)
+
+
+def _pack_dynamics(p: DynamicsParams) -> np.ndarray:
+    P = np.zeros(N_P)
+    P[P_MASS], P[P_G] = p.mass_kg, p.gravity_mps2
+    P[P_IXX : P_IZZ + 1] = p.inertia_kgm2
+    P[P_KF] = p.thrust_coefficient_n_per_radps2
+    P[P_WMAX], P[P_WMIN] = p.rotor_speed_max_radps, p.rotor_speed_min_radps
+    P[P_TAU] = p.motor_time_constant_s
+    P[P_DLX : P_DLZ + 1] = p.drag_linear_n_per_mps
+    P[P_DQ], P[P_DANG] = p.drag_quadratic_n_per_mps2, p.angular_drag_nm_per_radps
+    P[P_EULER] = 0.0 if p.integrator == "rk4" else 1.0
+    P[P_FRICTION] = 1.0 if p.ground_friction else 0.0
+    P[P_FMIN] = p.thrust_coefficient_n_per_radps2 * p.rotor_speed_min_radps**2
+    P[P_FMAX] = p.thrust_coefficient_n_per_radps2 * p.rotor_speed_max_radps**2
+    return P
+
+
+def _pack_control(c: ControlParams) -> np.ndarray:
+    return np.array(
+        [
+            c.position_gain_xy,
+            c.position_gain_z,
+            c.velocity_p_xy,
+            c.velocity_i_xy,
+            c.velocity_d_xy,
+            c.velocity_p_z,
+            c.velocity_i_z,
+            c.velocity_d_z,
+            c.speed_max_xy_mps,
+            c.speed_max_up_mps,
+            c.speed_max_down_mps,
+            c.accel_max_xy_mps2,
+            c.tilt_max_rad,
+            c.thrust_min_frac,
+            c.thrust_max_frac,
+            c.attitude_gain_rp,
+            c.attitude_gain_yaw,
+            c.rate_max_rp_radps,
+            c.rate_max_yaw_radps,
+            c.rate_p_rp,
+            c.rate_i_rp,
+            c.rate_d_rp,
+            c.rate_p_yaw,
+            c.rate_i_yaw,
+            c.integrator_limit_mps2,
+        ],
+        dtype=float,
+    )
+
+
+# --------------------------------------------------------------------------- state
+
+
+class RigidBodyState:
+    """Full state of the quadrotor: named views into the packed state vector.
+
+    Attributes
+    ----------
+    position : (3,) world ENU, m
+    velocity_mps : (3,) world ENU, m/s
+    orientation_xyzw : (4,) body FLU -> world ENU
+    angular_velocity_radps : (3,) body FLU, rad/s
+    rotor_speed_radps : (4,) actual rotor speeds, rad/s
+    specific_force_mps2 : (3,) body FLU, what an ideal accelerometer reads (+g up at rest), m/s^2
+    on_ground : bool, in contact with the ground at the end of the last substep
+
+    The array attributes are views: in-place changes (``s.velocity_mps[:] = 0``) and
+    assignments (``s.velocity_mps = v``) both change the state.
+    """
+
+    __slots__ = ("AUX", "X")
+
+    def __init__(self, X: np.ndarray | None = None, AUX: np.ndarray | None = None) -> None:
+        if X is None:
+            X = np.zeros(17)
+            X[9] = 1.0
+        if AUX is None:
+            AUX = np.array([0.0, 0.0, 9.81, 1.0])
+        self.X = X
+        self.AUX = AUX
+
+    @property
+    def position(self) -> np.ndarray:
+        return self.X[0:3]
+
+    @position.setter
+    def position(self, v: np.ndarray) -> None:
+        self.X[0:3] = v
+
+    @property
+    def velocity_mps(self) -> np.ndarray:
+        return self.X[3:6]
+
+    @velocity_mps.setter
+    def velocity_mps(self, v: np.ndarray) -> None:
+        self.X[3:6] = v
+
+    @property
+    def orientation_xyzw(self) -> np.ndarray:
+        return self.X[6:10]
+
+    @orientation_xyzw.setter
+    def orientation_xyzw(self, v: np.ndarray) -> None:
+        self.X[6:10] = v
+
+    @property
+    def angular_velocity_radps(self) -> np.ndarray:
+        return self.X[10:13]
+
+    @angular_velocity_radps.setter
+    def angular_velocity_radps(self, v: np.ndarray) -> None:
+        self.X[10:13] = v
+
+    @property
+    def rotor_speed_radps(self) -> np.ndarray:
+        return self.X[13:17]
+
+    @rotor_speed_radps.setter
+    def rotor_speed_radps(self, v: np.ndarray) -> None:
+        self.X[13:17] = v
+
+    @property
+    def specific_force_mps2(self) -> np.ndarray:
+        return self.AUX[0:3]
+
+    @specific_force_mps2.setter
+    def specific_force_mps2(self, v: np.ndarray) -> None:
+        self.AUX[0:3] = v
+
+    @property
+    def on_ground(self) -> bool:
+        return bool(self.AUX[3] != 0.0)
+
+    @on_ground.setter
+    def on_ground(self, v: bool) -> None:
+        self.AUX[3] = 1.0 if v else 0.0
+
+    def copy(self) -> RigidBodyState:
+        return RigidBodyState(self.X.copy(), self.AUX.copy())
+
+
+# --------------------------------------------------------------------------- geometry / mixer
+
+
+def rotor_geometry(p: DynamicsParams) -> tuple[np.ndarray, np.ndarray]:
+    """Rotor positions (4, 2) in the body x-y plane (m) and spin directions (4,)."""
+    offset = 0.0 if p.configuration == "+" else math.pi / 4
+    angles = offset + np.arange(4) * (math.pi / 2)
+    xy = p.arm_length_m * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    spin = np.array([1.0, -1.0, 1.0, -1.0])
+    return xy, spin
+
+
+def allocation_matrix(p: DynamicsParams) -> np.ndarray:
+    """(4, 4) matrix mapping rotor thrusts (N) to [collective thrust N, torque x, y, z N m]."""
+    xy, spin = rotor_geometry(p)
+    return np.stack([np.ones(4), xy[:, 1], -xy[:, 0], -spin * p.torque_coefficient_m], axis=0)
+
+
+class Mixer:
+    """Collective thrust and body torques to rotor thrusts, with PX4-like saturation priority.
+
+    Roll/pitch torque is kept over collective thrust where both cannot be met, and yaw torque
+    is the first to be reduced (PX4's airmode-off mixer).
+    """
+
+    def __init__(self, p: DynamicsParams) -> None:
+        self._inv = np.linalg.inv(allocation_matrix(p))
+        self.f_max = p.thrust_coefficient_n_per_radps2 * p.rotor_speed_max_radps**2
+        self.f_min = p.thrust_coefficient_n_per_radps2 * p.rotor_speed_min_radps**2
+
+    def mix(self, thrust_n: float, torque_nm: np.ndarray) -> np.ndarray:
+        """Rotor thrusts (4,) N within [f_min, f_max] for thrust (N) and torques (3,) N m."""
+        tau = np.asarray(torque_nm, dtype=float).reshape(3)
+        return _k_mix(float(thrust_n), tau, self._inv, self.f_min, self.f_max)
+
+
+# --------------------------------------------------------------------------- dynamics
+
+
+class Quadrotor:
+    """Rigid-body quadrotor with first-order motors, drag, gravity and ground contact.
+
+    Parameters
+    ----------
+    params : DynamicsParams
+    position : (3,) start position, world ENU, m
+    yaw_rad : start heading, rad
+    ground_height_fn : ``f(x, y) -> z`` terrain height under the vehicle, m; default: flat ground
+        at the start height.
+    """
+
+    def __init__(
+        self,
+        params: DynamicsParams,
+        position: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 0.0),
+        yaw_rad: float = 0.0,
+        ground_height_fn: GroundFn | None = None,
+    ) -> None:
+        self.p = params
+        pos = np.asarray(position, dtype=float).reshape(3)
+        if not np.all(np.isfinite(pos)) or not math.isfinite(yaw_rad):
+            raise ValueError(f"start pose must be finite, got {pos}, yaw {yaw_rad}")
+        ground_z = float(pos[2])
+        self.ground_height_fn: GroundFn = ground_height_fn or (lambda _x, _y: ground_z)
+        self.state = RigidBodyState()
+        self.state.position = pos
+        self.state.orientation_xyzw = quat_from_yaw(yaw_rad)
+        self.state.specific_force_mps2 = np.array([0.0, 0.0, params.gravity_mps2])
+        self.state.on_ground = pos[2] <= self.ground_height_fn(pos[0], pos[1]) + 1e-3
+        self.alloc = allocation_matrix(params)
+        self.alloc_inv = np.linalg.inv(self.alloc)
+        self.packed = _pack_dynamics(params)
+        self._kf = params.thrust_coefficient_n_per_radps2
+
+    @property
+    def max_thrust_n(self) -> float:
+        """Collective thrust with every rotor at its limit, N."""
+        return 4.0 * self._kf * self.p.rotor_speed_max_radps**2
+
+    @property
+    def hover_thrust_n(self) -> float:
+        return self.p.mass_kg * self.p.gravity_mps2
+
+    def ground_z(self) -> float:
+        """Terrain height under the vehicle now, m (NaN/inf from the terrain: -inf, no ground)."""
+        s = self.state
+        gz = float(self.ground_height_fn(float(s.position[0]), float(s.position[1])))
+        return gz if math.isfinite(gz) else -math.inf
+
+    def step(self, rotor_cmd_radps: np.ndarray, dt_s: float) -> None:
+        """Advance the state by ``dt_s`` seconds with rotor speed commands (4,) rad/s."""
+        cmd = np.asarray(rotor_cmd_radps, dtype=float).reshape(4)
+        s = self.state
+        _k_dyn_step(s.X, s.AUX, cmd, self.alloc, self.packed, float(dt_s), self.ground_z())
+
+    def apply_collision(self, normal: np.ndarray, depth_m: float) -> None:
+        """Resolve a contact with an obstacle.
+
+        Parameters
+        ----------
+        normal : (3,) world ENU, pointing from the obstacle towards the vehicle (normalised here)
+        depth_m : penetration depth, m (>= 0); the vehicle is pushed out by this much and its
+            velocity component into the obstacle is removed.
+        """
+        n = np.asarray(normal, dtype=float).reshape(3)
+        norm = float(np.linalg.norm(n))
+        if not math.isfinite(norm) or norm < 1e-9 or not math.isfinite(depth_m):
+            raise ValueError(
+                f"collision needs a finite non-zero normal and depth, got {n}, {depth_m}"
+            )
+        n = n / norm
+        s = self.state
+        s.position = s.position + n * max(0.0, float(depth_m))
+        vn = float(s.velocity_mps @ n)
+        if vn < 0.0:
+            s.velocity_mps = s.velocity_mps - vn * n
+
+
+# --------------------------------------------------------------------------- control
+
+
+_KINDS = {
+    "off": KIND_OFF,
+    "idle": KIND_IDLE,
+    "trajectory": KIND_TRAJECTORY,
+    "attitude": KIND_ATTITUDE,
+}
+
+
+@dataclass
+class ControlSetpoint:
+    """What the autopilot asks of the cascade for one control period.
+
+    ``kind``: ``"off"`` (disarmed, rotors stopped), ``"idle"`` (armed on the ground, rotors at
+    idle), ``"trajectory"`` (position/velocity/acceleration; NaN components are not
+    controlled: an axis with no position follows its velocity, and with neither holds velocity
+    zero), ``"attitude"`` (``attitude_xyzw`` and ``thrust_frac`` of the max thrust).
+    All vectors world ENU; yaw ENU (NaN: hold the current heading, plus ``yaw_rate_radps``).
+    """
+
+    kind: str = "off"
+    position: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    velocity_mps: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    acceleration_mps2: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    yaw_rad: float = math.nan
+    yaw_rate_radps: float = math.nan
+    speed_limit_xy_mps: float = math.nan
+    attitude_xyzw: np.ndarray | None = None
+    thrust_frac: float = math.nan
+
+    def pack(self) -> np.ndarray:
+        """The (18,) vector the kernels read (layout in the module comments)."""
+        sp = np.full(18, np.nan)
+        sp[0] = _KINDS[self.kind]
+        sp[1:4] = self.position
+        sp[4:7] = self.velocity_mps
+        sp[7:10] = self.acceleration_mps2
+        sp[10] = self.yaw_rad
+        sp[11] = self.yaw_rate_radps
+        sp[12] = self.speed_limit_xy_mps
+        if self.attitude_xyzw is not None:
+            sp[13:17] = self.attitude_xyzw
+        sp[17] = self.thrust_frac
+        return sp
+
+
+class CascadedController:
+    """PX4-style multicopter cascade from a :class:`ControlSetpoint` to rotor speed commands."""
+
+    def __init__(self, dyn: DynamicsParams, ctl: ControlParams) -> None:
+        self.dyn = dyn
+        self.ctl = ctl
+        self.mixer = Mixer(dyn)
+        self.alloc = allocation_matrix(dyn)
+        self.alloc_inv = np.linalg.inv(self.alloc)
+        self.packed_dynamics = _pack_dynamics(dyn)
+        self.max_thrust_n = 4.0 * self.mixer.f_max
+        self._kf = dyn.thrust_coefficient_n_per_radps2
+        self.memory = np.zeros(27)
+        self.reset()
+
+    def reset(self) -> None:
+        """Clear integrators and filter state (on arming, landing, mode changes to idle)."""
+        self.memory[:] = 0.0
+        self.memory[25] = 1.0
+
+    @property
+    def last_thrust_n(self) -> float:
+        return float(self.memory[15])
+
+    @property
+    def last_velocity_sp(self) -> np.ndarray:
+        return self.memory[16:19].copy()
+
+    @property
+    def last_rate_sp(self) -> np.ndarray:
+        return self.memory[19:22].copy()
+
+    @property
+    def last_attitude_sp(self) -> np.ndarray:
+        return self.memory[22:26].copy()
+
+    def hover_rotor_speed(self) -> float:
+        return math.sqrt(self.dyn.mass_kg * self.dyn.gravity_mps2 / 4.0 / self._kf)
+
+    def update(self, s: RigidBodyState, sp: ControlSetpoint, dt_s: float) -> np.ndarray:
+        """Rotor speed commands (4,) rad/s for state ``s`` and setpoint ``sp``."""
+        return _k_control(
+            s.X,
+            s.AUX,
+            self.memory,
+            sp.pack(),
+            _pack_control(self.ctl),
+            self.packed_dynamics,
+            self.alloc_inv,
+            float(dt_s),
+        )
+
+
+def run_substeps(
+    quad: Quadrotor,
+    ctl: CascadedController,
+    sp: ControlSetpoint,
+    n: int,
+    dt_s: float,
+) -> None:
+    """``n`` substeps of ``dt_s`` of controller + dynamics in one compiled call (the terrain is
+    sampled once, under the vehicle at the start)."""
+    s = quad.state
+    _k_substeps(
+        int(n),
+        float(dt_s),
+        s.X,
+        s.AUX,
+        ctl.memory,
+        sp.pack(),
+        _pack_control(ctl.ctl),
+        quad.packed,
+        quad.alloc,
+        quad.alloc_inv,
+        quad.ground_z(),
+    )

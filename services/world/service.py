@@ -1,0 +1,625 @@
+"""The ``world`` service: the simulated half of the HIL architecture.
+
+Two modes, chosen from the profile (``params.mode: auto``):
+
+* **sim** (profiles whose clock is ``sim``): the world owns the clock.  It steps the simulated
+  vehicle (:class:`services.world.vehicle_sim.SimVehicle`, with its MAVLink autopilot), resolves
+  its contacts with the scene, and publishes ``clock``, ``pose/truth``, ``imu`` and ``scan`` at
+  their rates in sim time, ``speed`` times faster than real time (0: as fast as possible).
+* **twin** (HIL profiles): a kinematic twin follows ``pose/mocap``; the LIDAR scans the virtual
+  scene at the twin's pose at the sensor rate, and a contact between the twin's body and a
+  virtual obstacle publishes ``event/collision`` at once, from the pose callback.
+
+pybullet (``p.DIRECT``, headless) holds the scene's collision primitives (cylinders, spheres,
+boxes, meshes; the ground is left to the vehicle model) and the vehicle's body cylinder; Embree
+casts the rays (:mod:`services.world.core.lidar`).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import pybullet as p
+
+from common.errors import FlexhilError, SceneError, SensorError
+from common.messages import Clock, Event, Imu, Message, Pose, Scan, Transform
+from services.world.core.contact import CollisionTracker, Contact
+from services.world.core.imu import ImuModel, ImuSpec
+from services.world.core.lidar import Lidar, RayCaster, make_sensor
+from services.world.core.scene import Scene, load_scene
+from services.world.core.transforms import compose, quat_from_euler
+from services.world.params import Params
+
+log = logging.getLogger(__name__)
+
+#: pybullet refuses larger ``rayTestBatch`` calls (numpy input of 16,384 rays returns nothing).
+BULLET_MAX_RAY_BATCH = 16_383
+#: Vertices per pybullet mesh shape (its importer has a fixed-size buffer).
+BULLET_MAX_MESH_VERTICES = 8_000
+
+Publish = Callable[[str, Message], None]
+
+
+# --------------------------------------------------------------------------- pybullet world
+
+
+class BulletScene:
+    """A headless pybullet world holding a scene.
+
+    Parameters
+    ----------
+    scene : the scene.
+    primitives : add one collision primitive per obstacle (contacts; the default).
+    meshes : add the scene's triangles as static concave meshes, ground included (the ray-cast
+        reference: exactly the triangles Embree traces).
+    body_radius_m, body_height_m : the vehicle's collision cylinder.
+    """
+
+    def __init__(
+        self, scene: Scene, primitives: bool = True, meshes: bool = False,
+        body_radius_m: float = 0.35, body_height_m: float = 0.3, body_offset_z_m: float = 0.0,
+    ) -> None:
+        self.scene = scene
+        self.cid = p.connect(p.DIRECT)
+        self._obstacle_of: dict[int, int] = {}
+        self.body_offset_z_m = float(body_offset_z_m)
+        self._half = np.array([body_radius_m, body_radius_m, body_height_m / 2.0])
+        #: Radius of a ball around the body origin that holds the body in any orientation.
+        self.reach_m = float(np.linalg.norm(self._half)) + abs(self.body_offset_z_m) + 0.02
+        self._free_centre = np.full(3, np.inf)
+        self._free_radius = 0.0
+        self.queries = 0
+        try:
+            if primitives:
+                for i, o in enumerate(scene.obstacles):
+                    uid = self._add_primitive(o)
+                    if uid is not None:
+                        self._obstacle_of[uid] = i
+            if meshes:
+                self._add_meshes()
+            shape = p.createCollisionShape(p.GEOM_CYLINDER, radius=body_radius_m,
+                                           height=body_height_m, physicsClientId=self.cid)
+            self.body = p.createMultiBody(0, shape, basePosition=[0, 0, -1000],
+                                          physicsClientId=self.cid)
+        except p.error as exc:
+            self.close()
+            raise SceneError(f"pybullet could not build scene {scene.name}: {exc}") from exc
+
+    def _add_primitive(self, o: Any) -> int | None:
+        c = self.cid
+        if o.shape == "cylinder":
+            shape = p.createCollisionShape(p.GEOM_CYLINDER, radius=o.radius_m,
+                                           height=o.height_m, physicsClientId=c)
+        elif o.shape == "sphere":
+            shape = p.createCollisionShape(p.GEOM_SPHERE, radius=o.radius_m, physicsClientId=c)
+        elif o.shape == "box":
+            shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=[s / 2 for s in o.size_m],
+                                           physicsClientId=c)
+        else:
+            a, b = o.triangles
+            uids = self._mesh_bodies(self.scene.triangles[a:b])
+            for uid in uids[1:]:
+                self._obstacle_of[uid] = self.scene.obstacles.index(o)
+            return uids[0] if uids else None
+        return p.createMultiBody(0, shape, basePosition=list(o.position), physicsClientId=c)
+
+    def _mesh_bodies(self, tris: np.ndarray) -> list[int]:
+        """Static concave mesh bodies of the triangles ``tris``, chunked under pybullet's cap."""
+        uids = []
+        per_chunk = BULLET_MAX_MESH_VERTICES // 3
+        for a in range(0, len(tris), per_chunk):
+            t = tris[a:a + per_chunk]
+            used, inv = np.unique(t.ravel(), return_inverse=True)
+            verts = self.scene.vertices[used].astype(np.float64)
+            shape = p.createCollisionShape(
+                p.GEOM_MESH, vertices=verts.tolist(), indices=inv.astype(int).tolist(),
+                flags=p.GEOM_FORCE_CONCAVE_TRIMESH, physicsClientId=self.cid,
+            )
+            uids.append(p.createMultiBody(0, shape, physicsClientId=self.cid))
+        return uids
+
+    def _add_meshes(self) -> None:
+        s = self.scene
+        ground = np.flatnonzero(s.owner < 0)
+        if len(ground):
+            self._mesh_bodies(s.triangles[ground])
+        for o in s.obstacles:
+            a, b = o.triangles
+            if b > a:
+                self._mesh_bodies(s.triangles[a:b])
+
+    # ------------------------------------------------------------------ queries
+
+    def ray_test(self, origins: npt.ArrayLike, directions: npt.ArrayLike, max_range_m: float
+                 ) -> npt.NDArray[np.float64]:
+        """pybullet ``rayTestBatch`` (all threads): distance to the first hit, ``inf`` if none."""
+        d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+        o = np.ascontiguousarray(np.broadcast_to(np.asarray(origins, np.float64), d.shape))
+        to = o + d * max_range_m
+        out = np.full(len(d), np.inf)
+        for a in range(0, len(d), BULLET_MAX_RAY_BATCH):
+            res = p.rayTestBatch(o[a:a + BULLET_MAX_RAY_BATCH], to[a:a + BULLET_MAX_RAY_BATCH],
+                                 numThreads=0, physicsClientId=self.cid)
+            uid = np.fromiter((r[0] for r in res), dtype=np.int64, count=len(res))
+            frac = np.fromiter((r[2] for r in res), dtype=np.float64, count=len(res))
+            out[a:a + len(res)] = np.where(uid >= 0, frac * max_range_m, np.inf)
+        return out
+
+    def contacts(self, position: npt.ArrayLike, orientation: npt.ArrayLike) -> list[Contact]:
+        """Contacts of the vehicle body at ``position`` (3,) / ``orientation`` (4,) xyzw."""
+        pos = np.asarray(position, dtype=np.float64).reshape(3)
+        centre, q = compose(pos, orientation, [0.0, 0.0, self.body_offset_z_m], [0, 0, 0, 1])
+        p.resetBasePositionAndOrientation(self.body, centre.tolist(), q.tolist(),
+                                          physicsClientId=self.cid)
+        reach = self.reach_m
+        found = p.getOverlappingObjects((centre - reach).tolist(), (centre + reach).tolist(),
+                                        physicsClientId=self.cid) or ()
+        out: list[Contact] = []
+        for uid, _link in found:
+            idx = self._obstacle_of.get(uid)
+            if idx is None:
+                continue
+            for cp in p.getClosestPoints(self.body, uid, 0.0, physicsClientId=self.cid) or ():
+                depth = -float(cp[8])
+                if depth <= 0.0:
+                    continue
+                o = self.scene.obstacles[idx]
+                # getClosestPoints(A=body, B=obstacle): contactNormalOnB points from B to A,
+                # i.e. from the obstacle towards the vehicle (checked in tests/world).
+                out.append(Contact(obstacle=o.name, kind=o.kind, depth_m=depth,
+                                   normal=np.asarray(cp[7], dtype=np.float64),
+                                   point=np.asarray(cp[6], dtype=np.float64)))
+        return out
+
+    def contacts_near(self, position: npt.ArrayLike, orientation: npt.ArrayLike
+                      ) -> list[Contact]:
+        """:meth:`contacts`, skipped while the body stays in the free ball of the last query.
+
+        The ball's radius is the scene's clearance lower bound minus the body's reach, so a
+        skipped query could not have found a contact.
+        """
+        pos = np.asarray(position, dtype=np.float64).reshape(3)
+        if float(np.linalg.norm(pos - self._free_centre)) < self._free_radius:
+            return []
+        self.queries += 1
+        found = self.contacts(pos, orientation)
+        if found:
+            self._free_radius = 0.0
+        else:
+            self._free_centre = pos.copy()
+            self._free_radius = self.scene.clearance(pos) - self.reach_m
+        return found
+
+    def close(self) -> None:
+        """Disconnect the pybullet client (idempotent)."""
+        if self.cid is not None and self.cid >= 0:
+            try:
+                p.disconnect(physicsClientId=self.cid)
+            except p.error:
+                pass
+            self.cid = -1
+
+
+# --------------------------------------------------------------------------- sensors
+
+
+def mount_of(params: Params) -> tuple[np.ndarray, np.ndarray]:
+    """LIDAR mount (position (3,), orientation (4,) xyzw) in the body frame."""
+    r, pt, y = np.radians(params.lidar.mount_rpy_deg)
+    return np.asarray(params.lidar.mount_position_m, dtype=np.float64), quat_from_euler(r, pt, y)
+
+
+class ScanWorker:
+    """Casts scans on a worker thread so physics goes on while Embree traces.
+
+    One scan at a time, in submission order: the noise stream (and so the scans) depend only on
+    the seed and the poses, never on timing.  ``submit`` blocks while the previous scan is still
+    being cast, which keeps the simulation at most one scan ahead of its sensor.
+    """
+
+    def __init__(self, lidar: Lidar, publish: Publish, max_range_m: float, name: str) -> None:
+        self.lidar = lidar
+        self.publish = publish
+        self.max_range_m = max_range_m
+        self.name = name
+        self.seq = 0
+        self.cast_s = 0.0
+        self.errors = 0
+        self._q: queue.Queue[tuple[float, np.ndarray, np.ndarray] | None] = queue.Queue(1)
+        self._thread = threading.Thread(target=self._loop, name="scan", daemon=True)
+        self._thread.start()
+
+    def submit(self, stamp: float, position: np.ndarray, orientation: np.ndarray,
+               stop: threading.Event) -> None:
+        while not stop.is_set():
+            try:
+                self._q.put((stamp, position, orientation), timeout=0.2)
+                return
+            except queue.Full:
+                continue
+
+    def _loop(self) -> None:
+        while True:
+            item = self._q.get()
+            try:
+                if item is None:
+                    return
+                stamp, pos, q = item
+                t0 = time.perf_counter()
+                try:
+                    pts, rings = self.lidar.scan(pos, q)
+                except SensorError as exc:
+                    self.errors += 1
+                    log.warning("scan at t=%.3f skipped: %s", stamp, exc)
+                    continue
+                self.cast_s += time.perf_counter() - t0
+                msg = Scan(stamp=stamp, points=pts, rings=rings, sensor_model=self.name,
+                           max_range_m=self.max_range_m, seq=self.seq,
+                           sensor_pose=Transform(position=tuple(pos), orientation=tuple(q)))
+                self.seq += 1
+                try:
+                    self.publish("scan", msg)
+                except Exception:
+                    self.errors += 1
+                    log.exception("publishing scan %d failed", msg.seq)
+            finally:
+                self._q.task_done()
+
+    def drain(self, timeout_s: float = 5.0) -> None:
+        """Wait (bounded) until the queued scan is published."""
+        deadline = time.monotonic() + timeout_s
+        while self._q.unfinished_tasks and time.monotonic() < deadline:
+            time.sleep(0.002)
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        try:
+            self._q.put(None, timeout=timeout_s)
+        except queue.Full:
+            log.warning("scan worker busy at shutdown")
+        self._thread.join(timeout_s)
+
+
+def make_lidar(params: Params, scene: Scene) -> tuple[Lidar, RayCaster]:
+    """The LIDAR of ``params`` over ``scene`` (noise seeded with ``params.seed``)."""
+    model = make_sensor(params.lidar)
+    caster = RayCaster(scene, threads=params.lidar.threads)
+    return Lidar(model, caster, np.random.default_rng([params.seed, 1])), caster
+
+
+def collision_event(c: Contact, stamp: float, source: str) -> Event:
+    """The ``event/collision`` message of a contact."""
+    return Event(
+        stamp=stamp, kind="collision",
+        detail=f"{source} vehicle hit {c.obstacle} ({c.kind}), {c.depth_m * 100:.1f} cm deep",
+        data={
+            "obstacle": c.obstacle, "obstacle_kind": c.kind, "depth_m": float(c.depth_m),
+            "x": float(c.point[0]), "y": float(c.point[1]), "z": float(c.point[2]),
+            "normal_x": float(c.normal[0]), "normal_y": float(c.normal[1]),
+            "normal_z": float(c.normal[2]), "source": source,
+        },
+    )
+
+
+def start_pose(params: Params, scene: Scene) -> tuple[np.ndarray, float]:
+    """Vehicle start position (m) and yaw (rad): the params' override or the scene's."""
+    pos = np.asarray(params.start_position_m if params.start_position_m is not None
+                     else scene.start, dtype=np.float64)
+    yaw = math.radians(params.start_yaw_deg) if params.start_yaw_deg is not None \
+        else scene.start_yaw_rad
+    return pos, yaw
+
+
+# --------------------------------------------------------------------------- sim mode
+
+
+@dataclass
+class SimStats:
+    """What a sim run did (for logs, tests and the benchmark)."""
+
+    sim_time_s: float = 0.0
+    wall_time_s: float = 0.0
+    steps: int = 0
+    scans: int = 0
+    collisions: int = 0
+
+    @property
+    def rtf(self) -> float:
+        """Real-time factor achieved (sim seconds per wall second)."""
+        return self.sim_time_s / self.wall_time_s if self.wall_time_s > 0 else 0.0
+
+
+class SimLoop:
+    """The sim-mode world: vehicle, contacts, clock, truth, IMU and LIDAR, in sim time.
+
+    Bus-free: everything leaves through ``publish(topic, message)``, so the benchmark runs the
+    same loop without Zenoh.
+
+    Parameters
+    ----------
+    params : world parameters.
+    scene : the scene.
+    publish : called for every outgoing message.
+    vehicle : the simulated vehicle (``SimVehicle``-like: ``step``, ``state``, ``on_collision``,
+        ``close``); default: a new :class:`~services.world.vehicle_sim.SimVehicle`.
+    """
+
+    def __init__(self, params: Params, scene: Scene, publish: Publish,
+                 vehicle: Any | None = None) -> None:
+        self.params = params
+        self.scene = scene
+        self.publish = publish
+        self.stats = SimStats()
+        self.dt_s = 1.0 / params.vehicle.dynamics.physics_rate_hz
+        pos, yaw = start_pose(params, scene)
+        self._closers: list[Callable[[], None]] = []
+        try:
+            self.bullet = BulletScene(scene, body_radius_m=params.twin.body_radius_m,
+                                      body_height_m=params.twin.body_height_m,
+                                      body_offset_z_m=params.twin.body_offset_z_m)
+            self._closers.append(self.bullet.close)
+            if vehicle is None:
+                from services.world.vehicle_sim import SimVehicle
+
+                vehicle = SimVehicle(
+                    params.vehicle, start_position=pos, start_yaw_rad=yaw,
+                    ground_height_fn=scene.ground.height_at,
+                )
+            self.vehicle = vehicle
+            self._closers.append(vehicle.close)
+            self.worker: ScanWorker | None = None
+            if params.lidar.enabled:
+                lidar, caster = make_lidar(params, scene)
+                self._closers.append(caster.close)
+                self.worker = ScanWorker(lidar, publish, lidar.model.max_range_m,
+                                         lidar.model.name)
+                self._closers.insert(0, self.worker.close)
+                self.scan_rate_hz = lidar.model.rate_hz
+            self.imu = ImuModel(ImuSpec(
+                gyro_noise_density=params.imu.gyro_noise_density,
+                gyro_bias_random_walk=params.imu.gyro_bias_random_walk,
+                accel_noise_density=params.imu.accel_noise_density,
+                accel_bias_random_walk=params.imu.accel_bias_random_walk,
+                gyro_bias_initial_radps=params.imu.gyro_bias_initial_radps,
+                accel_bias_initial_mps2=params.imu.accel_bias_initial_mps2,
+            ), np.random.default_rng([params.seed, 2]))
+        except BaseException:
+            self.close()
+            raise
+        self.mount = mount_of(params)
+        self.tracker = CollisionTracker(params.twin.collision_repeat_s)
+        self.step_index = 0
+
+    def _due(self, rate_hz: float) -> bool:
+        """True on the steps where a ``rate_hz`` stream is due (a fixed grid in sim time)."""
+        k = self.step_index
+        per = rate_hz * self.dt_s
+        return math.floor(k * per + 1e-9) != math.floor((k - 1) * per + 1e-9) or k == 0
+
+    def step(self, stop: threading.Event) -> None:
+        """Advance one physics step and publish whatever is due at the new time."""
+        self.step_index += 1
+        t = self.step_index * self.dt_s
+        v = self.vehicle
+        v.step(self.dt_s, t)
+        s = v.state
+        if self.params.collisions:
+            contacts = self.bullet.contacts_near(s.position, s.orientation_xyzw)
+            for c in contacts:
+                v.on_collision(c.normal, c.depth_m)
+            for c in self.tracker.update(contacts, t):
+                self.stats.collisions += 1
+                log.warning("collision: %s at t=%.2f", c.obstacle, t)
+                self.publish("event/collision", collision_event(c, t, "sim"))
+            if contacts:
+                s = v.state
+        p_cfg = self.params
+        if self._due(p_cfg.clock_rate_hz):
+            self.publish("clock", Clock(stamp=t, wall_time=time.time(), speed=p_cfg.speed))
+        if self._due(p_cfg.pose_rate_hz):
+            self.publish("pose/truth", Pose(
+                stamp=t, position=tuple(s.position), orientation=tuple(s.orientation_xyzw),
+                velocity_mps=tuple(s.velocity_mps),
+                angular_velocity_radps=tuple(s.angular_velocity_radps), source="truth",
+            ))
+        if p_cfg.imu.enabled and self._due(p_cfg.imu.rate_hz):
+            gyro, accel = self.imu.sample(s.angular_velocity_radps, s.specific_force_mps2,
+                                          1.0 / p_cfg.imu.rate_hz)
+            self.publish("imu", Imu(stamp=t, angular_velocity_radps=tuple(gyro),
+                                    linear_acceleration_mps2=tuple(accel)))
+        if self.worker is not None and self._due(self.scan_rate_hz):
+            pos, q = compose(s.position, s.orientation_xyzw, *self.mount)
+            self.worker.submit(t, pos, q, stop)
+            self.stats.scans += 1
+        self.stats.steps += 1
+        self.stats.sim_time_s = t
+
+    def run(self, stop: threading.Event, speed: float | None = None,
+            max_sim_time_s: float | None = None) -> SimStats:
+        """Step until ``stop`` (or ``max_sim_time_s``), paced at ``speed`` x real time."""
+        speed = self.params.speed if speed is None else speed
+        wall0 = time.monotonic()
+        t0 = self.stats.sim_time_s
+        last_log = wall0
+        while not stop.is_set():
+            if max_sim_time_s is not None and self.stats.sim_time_s >= max_sim_time_s - 1e-9:
+                break
+            self.step(stop)
+            now = time.monotonic()
+            if speed > 0:
+                ahead = (self.stats.sim_time_s - t0) / speed - (now - wall0)
+                if ahead > 0.002:
+                    stop.wait(min(ahead, 0.5))
+            if now - last_log > 10.0:
+                last_log = now
+                log.info("sim t=%.1f s, rtf %.2f, scans %d, collisions %d",
+                         self.stats.sim_time_s, (self.stats.sim_time_s - t0) / (now - wall0),
+                         self.stats.scans, self.stats.collisions)
+        if self.worker is not None:
+            self.worker.drain()
+        self.stats.wall_time_s += time.monotonic() - wall0
+        return self.stats
+
+    def close(self) -> None:
+        """Release the vehicle (its MAVLink sockets), the scan worker, the physics client."""
+        for fn in self._closers:
+            try:
+                fn()
+            except Exception:
+                log.exception("closing %s failed", fn)
+        self._closers.clear()
+
+
+# --------------------------------------------------------------------------- twin mode
+
+
+class Twin:
+    """The twin-mode world: follow poses, report contacts at once, scan at the sensor rate.
+
+    Parameters
+    ----------
+    params, scene : as for :class:`SimLoop`.
+    publish : called for every outgoing message (from the pose thread for collisions, from the
+        scan worker for scans).
+    """
+
+    def __init__(self, params: Params, scene: Scene, publish: Publish) -> None:
+        self.params = params
+        self.scene = scene
+        self.publish = publish
+        self._lock = threading.Lock()
+        self._pose: Pose | None = None
+        self._pose_wall = 0.0
+        self._closed = False
+        self.poses = 0
+        self.rejected = 0
+        self.collisions = 0
+        self.bullet = BulletScene(scene, body_radius_m=params.twin.body_radius_m,
+                                  body_height_m=params.twin.body_height_m,
+                                  body_offset_z_m=params.twin.body_offset_z_m)
+        self.tracker = CollisionTracker(params.twin.collision_repeat_s)
+        self.mount = mount_of(params)
+        self.worker: ScanWorker | None = None
+        self.caster: RayCaster | None = None
+        self.scan_rate_hz = 10.0
+        if params.lidar.enabled:
+            try:
+                lidar, self.caster = make_lidar(params, scene)
+            except BaseException:
+                self.bullet.close()
+                raise
+            self.worker = ScanWorker(lidar, publish, lidar.model.max_range_m, lidar.model.name)
+            self.scan_rate_hz = lidar.model.rate_hz
+
+    def on_pose(self, msg: Pose) -> None:
+        """A pose of the real vehicle: move the twin, report a contact at once."""
+        if not msg.tracking_valid and not self.params.twin.scan_on_invalid_tracking:
+            self.rejected += 1
+            return
+        with self._lock:
+            if self._closed:
+                return
+            if self._pose is not None and msg.stamp < self._pose.stamp:
+                self.rejected += 1
+                return
+            self._pose = msg
+            self._pose_wall = time.monotonic()
+            self.poses += 1
+            if not self.params.collisions:
+                return
+            contacts = self.bullet.contacts_near(msg.position, msg.orientation)
+            due = self.tracker.update(contacts, msg.stamp)
+        for c in due:
+            self.collisions += 1
+            log.warning("twin collision: %s, depth %.3f m", c.obstacle, c.depth_m)
+            self.publish("event/collision", collision_event(c, msg.stamp, "twin"))
+
+    def scan_once(self, stop: threading.Event) -> bool:
+        """Scan at the latest fresh pose; ``False`` when there is none."""
+        with self._lock:
+            pose, age = self._pose, time.monotonic() - self._pose_wall
+        if pose is None or self.worker is None or age > self.params.twin.pose_timeout_s:
+            return False
+        pos, q = compose(pose.position, pose.orientation, *self.mount)
+        self.worker.submit(pose.stamp, pos, q, stop)
+        return True
+
+    def close(self) -> None:
+        if self.worker is not None:
+            self.worker.close()
+        if self.caster is not None:
+            self.caster.close()
+        with self._lock:
+            self._closed = True
+            self.bullet.close()
+
+
+# --------------------------------------------------------------------------- service body
+
+
+def world_mode(params: Any, profile: Any) -> str:
+    """``sim`` or ``twin``: the profile's sim clock (or truth pose source) means sim."""
+    mode = getattr(params, "mode", "auto")
+    if mode in ("sim", "twin"):
+        return mode
+    if getattr(profile, "clock", "wall") == "sim" or getattr(profile, "pose_source", "") == "truth":
+        return "sim"
+    return "twin"
+
+
+def run(ctx: Any) -> None:
+    """Service body (see the module doc); returns when ``ctx.stop`` is set."""
+    params: Params = ctx.params
+    speed = ctx.overrides.get("speed", params.speed) if getattr(ctx, "overrides", None) \
+        else params.speed
+    scene = load_scene(params.scene, params.scene_seed)
+    mode = world_mode(params, ctx.profile)
+    log.info("world: mode %s, scene %s", mode, scene.summary())
+
+    def publish(topic: str, msg: Message) -> None:
+        ctx.bus.publish(topic, msg)
+
+    if mode == "sim":
+        loop = SimLoop(params, scene, publish)
+        try:
+            stats = loop.run(ctx.stop, speed=float(speed), max_sim_time_s=params.max_sim_time_s)
+            log.info("sim done: %.1f s sim in %.1f s wall (rtf %.2f), %d scans, %d collisions",
+                     stats.sim_time_s, stats.wall_time_s, stats.rtf, stats.scans,
+                     stats.collisions)
+        finally:
+            loop.close()
+        return
+
+    twin = Twin(params, scene, publish)
+    try:
+        ctx.bus.subscribe(params.twin.pose_topic, twin.on_pose, Pose)
+        period = 1.0 / twin.scan_rate_hz
+        next_t = time.monotonic()
+        waiting_logged = False
+        while not ctx.stop.is_set():
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay < -period:
+                next_t = time.monotonic()
+            elif delay > 0 and ctx.stop.wait(delay):
+                break
+            try:
+                scanned = twin.scan_once(ctx.stop)
+            except FlexhilError as exc:
+                log.warning("twin scan failed: %s", exc)
+                continue
+            if not scanned and not waiting_logged:
+                log.info("twin: waiting for poses on %s", params.twin.pose_topic)
+            waiting_logged = waiting_logged or not scanned
+        log.info("twin done: %d poses (%d rejected), %d collision events",
+                 twin.poses, twin.rejected, twin.collisions)
+    finally:
+        twin.close()

@@ -1,0 +1,315 @@
+"""The vehicle over real UDP on loopback, driven by a pymavlink client like an onboard computer
+or a GCS would: heartbeat and modes, arming, offboard velocity/position flight, landing,
+message intervals and requests, external poses, garbage on the wire, several peers."""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import time
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+
+from services.world.vehicle_sim import px4_custom_mode
+
+pytestmark = pytest.mark.integration
+
+ML = mavutil.mavlink
+VEL_ONLY = 0b0000_1001_1100_0111  # ignore position, acceleration, yaw rate (keep yaw)
+POS_ONLY = 0b0000_1001_1111_1000  # ignore velocity, acceleration, yaw rate
+OFFBOARD = 6
+
+
+class Client:
+    """A pymavlink GCS/onboard on ``udpin:127.0.0.1:<port>`` that streams a setpoint at 20 Hz
+    while it waits (single thread: pymavlink connections are not thread-safe)."""
+
+    def __init__(self, port: int) -> None:
+        self.m = mavutil.mavlink_connection(
+            f"udpin:127.0.0.1:{port}", source_system=255, source_component=190
+        )
+        self.setpoint: dict | None = None
+        self._next_sp = 0.0
+        self.last: dict[str, object] = {}
+        self.counts: dict[str, int] = {}
+
+    def close(self) -> None:
+        self.m.close()
+
+    def _stream(self) -> None:
+        now = time.monotonic()
+        if self.setpoint is not None and now >= self._next_sp:
+            self._next_sp = now + 0.05
+            sp = self.setpoint
+            self.m.mav.set_position_target_local_ned_send(
+                0,
+                1,
+                1,
+                ML.MAV_FRAME_LOCAL_NED,
+                sp["mask"],
+                *sp.get("pos", (0.0, 0.0, 0.0)),
+                *sp.get("vel", (0.0, 0.0, 0.0)),
+                0.0,
+                0.0,
+                0.0,
+                sp.get("yaw", 0.0),
+                0.0,
+            )
+
+    def pump(self, seconds: float, until=None, types=None):
+        """Receive (and stream) for up to ``seconds``; returns the first message for which
+        ``until(msg)`` is true, else None."""
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            self._stream()
+            msg = self.m.recv_match(blocking=True, timeout=0.02)
+            if msg is None:
+                continue
+            t = msg.get_type()
+            self.last[t] = msg
+            self.counts[t] = self.counts.get(t, 0) + 1
+            if until is not None and (types is None or t in types) and until(msg):
+                return msg
+        return None
+
+    def command(self, cmd: int, *params: float, timeout_s: float = 3.0):
+        p = list(params) + [0.0] * (7 - len(params))
+        self.m.mav.command_long_send(1, 1, cmd, 0, *p)
+        ack = self.pump(timeout_s, until=lambda m: m.command == cmd, types={"COMMAND_ACK"})
+        assert ack is not None, f"no COMMAND_ACK for {cmd}"
+        return ack
+
+    def heartbeat(self, timeout_s: float = 5.0):
+        hb = self.pump(timeout_s, until=lambda m: True, types={"HEARTBEAT"})
+        assert hb is not None, "no heartbeat"
+        return hb
+
+
+@pytest.fixture
+def client(udp_vehicle):
+    vehicle, runner, port = udp_vehicle
+    c = Client(port)
+    try:
+        yield vehicle, runner, c
+    finally:
+        c.close()
+
+
+def test_heartbeat_looks_like_px4(client) -> None:
+    vehicle, _, c = client
+    hb = c.heartbeat()
+    assert hb.get_srcSystem() == 1 and hb.get_srcComponent() == 1
+    assert hb.autopilot == ML.MAV_AUTOPILOT_PX4
+    assert hb.type == ML.MAV_TYPE_QUADROTOR
+    assert hb.base_mode & ML.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    assert not hb.base_mode & ML.MAV_MODE_FLAG_SAFETY_ARMED
+    assert (hb.custom_mode >> 16) & 0xFF == 4 and (hb.custom_mode >> 24) == 3  # AUTO.LOITER
+    assert hb.system_status == ML.MAV_STATE_STANDBY
+    assert c.m.flightmode == "LOITER"  # pymavlink's own PX4 decoding agrees
+    assert hb.custom_mode == px4_custom_mode(vehicle.state.mode)
+    # The other telemetry streams are there too.
+    c.pump(1.5)
+    for t in (
+        "SYS_STATUS",
+        "LOCAL_POSITION_NED",
+        "ATTITUDE",
+        "ATTITUDE_QUATERNION",
+        "HIGHRES_IMU",
+        "EXTENDED_SYS_STATE",
+        "ALTITUDE",
+    ):
+        assert c.counts.get(t, 0) > 0, f"no {t}"
+    assert c.last["EXTENDED_SYS_STATE"].landed_state == ML.MAV_LANDED_STATE_ON_GROUND
+    imu = c.last["HIGHRES_IMU"]
+    assert imu.zacc == pytest.approx(-9.81, abs=0.05)  # FRD: at rest it reads -g on z
+
+
+def test_offboard_velocity_flight_and_landing(client) -> None:
+    vehicle, _, c = client
+    c.heartbeat()
+    # OFFBOARD before any setpoint: refused, like PX4.
+    ack = c.command(ML.MAV_CMD_DO_SET_MODE, ML.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, OFFBOARD)
+    assert ack.result == ML.MAV_RESULT_TEMPORARILY_REJECTED
+    assert c.command(ML.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == ML.MAV_RESULT_ACCEPTED
+    assert c.pump(
+        3.0, until=lambda m: m.base_mode & ML.MAV_MODE_FLAG_SAFETY_ARMED, types={"HEARTBEAT"}
+    )
+    # Stream "up at 1 m/s" (NED z negative) for over a second, then switch.
+    c.setpoint = {"mask": VEL_ONLY, "vel": (0.0, 0.0, -1.0), "yaw": 0.0}
+    c.pump(1.3)
+    ack = c.command(ML.MAV_CMD_DO_SET_MODE, ML.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, OFFBOARD)
+    assert ack.result == ML.MAV_RESULT_ACCEPTED
+    hb = c.pump(3.0, until=lambda m: (m.custom_mode >> 16) & 0xFF == OFFBOARD, types={"HEARTBEAT"})
+    assert hb is not None and c.m.flightmode == "OFFBOARD"
+    up = c.pump(10.0, until=lambda m: m.z < -2.0, types={"LOCAL_POSITION_NED"})
+    assert up is not None, f"did not climb: {vehicle.state.position}"
+    # North at 1 m/s: NED x grows, which is world ENU y.
+    y0 = vehicle.state.position[1]
+    c.setpoint = {"mask": VEL_ONLY, "vel": (1.0, 0.0, 0.0), "yaw": 0.0}
+    c.pump(4.0)
+    st = vehicle.state
+    assert st.position[1] - y0 > 2.0, f"did not fly north: {st.position}"
+    assert abs(st.position[0]) < 0.3
+    lp = c.pump(1.0, until=lambda m: True, types={"LOCAL_POSITION_NED"})
+    st = vehicle.state
+    assert lp.x == pytest.approx(st.position[1], abs=0.15)
+    assert lp.y == pytest.approx(st.position[0], abs=0.15)
+    assert lp.z == pytest.approx(-st.position[2], abs=0.15)
+    assert lp.vx == pytest.approx(1.0, abs=0.2)
+    # Yaw 0 in NED is facing north: ENU heading pi/2.
+    att = c.pump(1.0, until=lambda m: True, types={"ATTITUDE"})
+    assert att.yaw == pytest.approx(0.0, abs=0.1)
+    # Land: ack, descend, detect, auto-disarm.
+    c.setpoint = None
+    assert c.command(ML.MAV_CMD_NAV_LAND).result == ML.MAV_RESULT_ACCEPTED
+    landed = c.pump(
+        15.0,
+        until=lambda m: m.landed_state == ML.MAV_LANDED_STATE_ON_GROUND,
+        types={"EXTENDED_SYS_STATE"},
+    )
+    assert landed is not None, f"never landed: {vehicle.state}"
+    disarmed = c.pump(
+        6.0, until=lambda m: not m.base_mode & ML.MAV_MODE_FLAG_SAFETY_ARMED, types={"HEARTBEAT"}
+    )
+    assert disarmed is not None, "no auto-disarm"
+    assert vehicle.state.landed and vehicle.state.position[2] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_offboard_position_setpoint_in_ned(client) -> None:
+    vehicle, _, c = client
+    c.heartbeat()
+    c.setpoint = {"mask": POS_ONLY, "pos": (1.0, 2.0, -3.0), "yaw": math.pi / 2}
+    c.pump(1.3)
+    assert c.command(ML.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == ML.MAV_RESULT_ACCEPTED
+    ack = c.command(ML.MAV_CMD_DO_SET_MODE, ML.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, OFFBOARD)
+    assert ack.result == ML.MAV_RESULT_ACCEPTED
+    got = c.pump(
+        15.0,
+        until=lambda m: abs(m.x - 1.0) < 0.1 and abs(m.y - 2.0) < 0.1 and abs(m.z + 3.0) < 0.1,
+        types={"LOCAL_POSITION_NED"},
+    )
+    assert got is not None, f"position not reached: {vehicle.state.position}"
+    # NED (1, 2, -3) is ENU (2, 1, 3); NED yaw pi/2 (east) is ENU yaw 0.
+    assert vehicle.state.position == pytest.approx([2.0, 1.0, 3.0], abs=0.15)
+    att = c.pump(2.0, until=lambda m: abs(m.yaw - math.pi / 2) < 0.05, types={"ATTITUDE"})
+    assert att is not None, f"yaw not reached: {c.last.get('ATTITUDE')}"
+
+
+def test_takeoff_command_with_amsl_altitude(client) -> None:
+    vehicle, _, c = client
+    c.heartbeat()
+    # Disarmed takeoff is refused; armed it goes to param7 (AMSL, home at 0 m AMSL).
+    ack = c.command(ML.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, 2.0)
+    assert ack.result == ML.MAV_RESULT_TEMPORARILY_REJECTED
+    assert c.command(ML.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == ML.MAV_RESULT_ACCEPTED
+    ack = c.command(ML.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, 2.0)
+    assert ack.result == ML.MAV_RESULT_ACCEPTED
+    hold = c.pump(
+        10.0,
+        until=lambda m: (m.custom_mode >> 24) == 3 and m.base_mode & ML.MAV_MODE_FLAG_SAFETY_ARMED,
+        types={"HEARTBEAT"},
+    )
+    assert hold is not None, "takeoff never completed"
+    c.pump(2.0)
+    assert vehicle.state.position[2] == pytest.approx(2.0, abs=0.2)
+    alt = c.pump(1.0, until=lambda m: True, types={"ALTITUDE"})
+    assert alt.altitude_relative == pytest.approx(2.0, abs=0.2)
+    # Disarm in the air is refused without force.
+    assert c.command(ML.MAV_CMD_COMPONENT_ARM_DISARM, 0).result == ML.MAV_RESULT_DENIED
+    text = c.pump(1.0, until=lambda m: "Disarming denied" in m.text, types={"STATUSTEXT"})
+    assert text is not None and text.severity == ML.MAV_SEVERITY_CRITICAL
+
+
+def test_message_interval_and_requests(client) -> None:
+    vehicle, _, c = client
+    c.heartbeat()
+    ack = c.command(ML.MAV_CMD_SET_MESSAGE_INTERVAL, ML.MAVLINK_MSG_ID_ATTITUDE, 200_000)
+    assert ack.result == ML.MAV_RESULT_ACCEPTED
+    stamps: list[int] = []
+    c.pump(2.5, until=lambda m: stamps.append(m.time_boot_ms) and False, types={"ATTITUDE"})
+    stamps = stamps[1:]  # the first may predate the change
+    assert len(stamps) >= 5
+    rate = (len(stamps) - 1) / ((stamps[-1] - stamps[0]) / 1000.0)
+    assert rate == pytest.approx(5.0, rel=0.15)
+    ack = c.command(ML.MAV_CMD_SET_MESSAGE_INTERVAL, ML.MAVLINK_MSG_ID_ATTITUDE, -1)
+    assert ack.result == ML.MAV_RESULT_ACCEPTED
+    c.pump(0.2)
+    assert c.pump(1.0, until=lambda m: True, types={"ATTITUDE"}) is None
+    ack = c.command(ML.MAV_CMD_REQUEST_MESSAGE, ML.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+    assert ack.result == ML.MAV_RESULT_ACCEPTED
+    ver = c.pump(2.0, until=lambda m: True, types={"AUTOPILOT_VERSION"})
+    assert ver is not None and ver.capabilities & ML.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    assert c.command(ML.MAV_CMD_DO_FENCE_ENABLE, 1).result == ML.MAV_RESULT_UNSUPPORTED
+    # Parameters: set one, read it back, and the autopilot uses it.
+    c.m.mav.param_set_send(1, 1, b"MIS_TAKEOFF_ALT", 4.0, ML.MAV_PARAM_TYPE_REAL32)
+    pv = c.pump(2.0, until=lambda m: m.param_id == "MIS_TAKEOFF_ALT", types={"PARAM_VALUE"})
+    assert pv is not None and pv.param_value == pytest.approx(4.0)
+    assert vehicle.params.autopilot.takeoff_altitude_m == pytest.approx(4.0)
+
+
+def test_vision_pose_is_converted_to_enu(client) -> None:
+    vehicle, _, c = client
+    c.heartbeat()
+    c.m.mav.vision_position_estimate_send(123_000_000, 1.0, 2.0, -3.0, 0.0, 0.0, 0.0)
+    c.pump(0.5)
+    vp = vehicle.vision_pose
+    assert vp is not None
+    assert vp.position == pytest.approx([2.0, 1.0, 3.0])
+    assert vp.stamp_s == pytest.approx(123.0)
+    x, y, z, w = vp.orientation_xyzw
+    assert math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)) == pytest.approx(math.pi / 2)
+    # ODOMETRY (MAVLink 2) too: facing east in NED (yaw pi/2) is ENU yaw 0.
+    q_ned = [math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4)]
+    c.m.mav.odometry_send(
+        5_000_000,
+        ML.MAV_FRAME_LOCAL_NED,
+        ML.MAV_FRAME_BODY_FRD,
+        4.0,
+        -1.0,
+        -0.5,
+        q_ned,
+        0,
+        0,
+        0,
+        0,
+        0,
+        0,
+        [math.nan] * 21,
+        [math.nan] * 21,
+    )
+    c.pump(0.5)
+    vp = vehicle.vision_pose
+    assert vp.position == pytest.approx([-1.0, 4.0, 0.5])
+    assert vp.orientation_xyzw == pytest.approx([0.0, 0.0, 0.0, 1.0], abs=1e-6)  # float32
+    # A NaN pose is rejected and counted, the last good one kept.
+    rejected = vehicle.stats["rx_rejected"]
+    c.m.mav.vision_position_estimate_send(1, math.nan, 0.0, 0.0, 0.0, 0.0, 0.0)
+    c.pump(0.5)
+    assert vehicle.stats["rx_rejected"] == rejected + 1
+    assert vehicle.vision_pose.position == pytest.approx([-1.0, 4.0, 0.5])
+
+
+def test_garbage_is_counted_and_a_second_peer_is_answered(client) -> None:
+    vehicle, _, c = client
+    c.heartbeat()
+    addr = vehicle.mavlink_addresses[0]
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+        raw.settimeout(2.0)
+        raw.bind(("127.0.0.1", 0))
+        rng = np.random.default_rng(7)
+        for n in range(300):
+            payload = rng.integers(0, 256, size=int(rng.integers(1, 300)), dtype=np.uint8)
+            if n % 3 == 0:
+                payload[0] = 0xFD  # looks like a MAVLink 2 start
+            raw.sendto(payload.tobytes(), ("127.0.0.1", addr[1]))
+        raw.sendto(os.urandom(2000), ("127.0.0.1", addr[1]))
+        # This stranger talked to the vehicle, so it now gets telemetry as well.
+        got = raw.recv(65535)
+        assert got[0] in (0xFD, 0xFE)
+    c.pump(1.0)
+    assert vehicle.stats["rx_bad"] > 0
+    # The vehicle is alive and still obeys a proper command.
+    assert c.command(ML.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == ML.MAV_RESULT_ACCEPTED
