@@ -17,6 +17,22 @@ datagrams and forgotten when silent).
 This is the only module that knows NED: the local NED frame has its origin at the world origin
 (or the start position, ``mavlink.local_origin``) with x north, y east, z down; body FRD.
 
+Usage (world, labsim)::
+
+    params = VehicleParams()                     # or Params.vehicle from the profile
+    params.mavlink.links = [MavlinkLinkParams(bind_port=0, remote_port=14540)]  # tests: free
+    v = SimVehicle(params, start_position=(0, 0, 0), start_yaw_rad=0.0,
+                   ground_height_fn=terrain.height_at)
+    v.step(0.004, t)                              # every physics step, on the session clock
+    s = v.state                                   # VehicleState snapshot, world ENU
+    v.on_collision(normal_from_obstacle, depth_m) # after a contact query
+    v.close()
+
+Without MAVLink (``mavlink=False``) drive it through :attr:`SimVehicle.autopilot`
+(:class:`~services.world.core.px4.Autopilot`: ``arm``, ``takeoff``, ``set_mode``,
+``offboard_setpoint`` ...).  Call :func:`services.world.core.quadrotor.warm_up` early in a
+fresh checkout: the compiled kernels take ~10 s to build once (then cached on disk).
+
 Threading: :meth:`SimVehicle.step` is meant to be called from one thread; :attr:`state`,
 :attr:`vision_pose`, :meth:`external_pose` and :meth:`on_collision` are safe from others.
 Times: ``sim_time_s`` is the caller's clock at the start of the step (sim time in simulated
@@ -496,7 +512,7 @@ class SimVehicle:
     def _open_link(self, lp: MavlinkLinkParams) -> _Link:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            # No SO_REUSEADDR: on Linux it lets two vehicles share a UDP port silently.
             sock.bind((lp.bind_host, lp.bind_port))
         except OSError as exc:
             sock.close()
@@ -563,7 +579,16 @@ class SimVehicle:
                         self._handle(lk, msg, t)
                     except (ValueError, TypeError, OverflowError, struct.error) as exc:
                         self.stats["rx_rejected"] += 1
-                        log.warning("MAVLink %s from %s rejected: %s", msg.get_type(), addr, exc)
+                        n = self.stats["rx_rejected"]
+                        # Every rejection is counted; a flood is not logged line by line.
+                        if n <= 10 or n % 100 == 0:
+                            log.warning(
+                                "MAVLink %s from %s rejected (%d so far): %s",
+                                msg.get_type(),
+                                addr,
+                                n,
+                                exc,
+                            )
                     except Exception:
                         # A message we mishandle must not take the vehicle down mid-flight.
                         self.stats["rx_rejected"] += 1
@@ -685,7 +710,8 @@ class SimVehicle:
         except (ValueError, OverflowError) as exc:
             # NaN/inf where an integer belongs: refuse, but still answer.
             self.stats["rx_rejected"] += 1
-            log.warning("command %d with bad parameters %s: %s", cmd, p, exc)
+            if self.stats["rx_rejected"] <= 10 or self.stats["rx_rejected"] % 100 == 0:
+                log.warning("command %d with bad parameters %s: %s", cmd, p, exc)
             result = CommandResult.DENIED
         self._send(
             lk,
@@ -1099,7 +1125,7 @@ class SimVehicle:
         s = self.quadrotor.state
         rel = float(s.position[2] - self.autopilot.home[2])
         amsl = self.params.mavlink.home_amsl_m + rel
-        gz = float(self.quadrotor.ground_height_fn(float(s.position[0]), float(s.position[1])))
+        gz = self.quadrotor.ground_z()
         return e.altitude_encode(
             self._boot_us(),
             amsl,

@@ -198,3 +198,24 @@ def test_quaternion_matrix_round_trip(roll: float, pitch: float, yaw: float) -> 
     assert min(np.abs(q - q2).max(), np.abs(q + q2).max()) < 1e-9
     R = quat_to_rot(q)
     assert np.abs(R.T @ R - np.eye(3)).max() < 1e-9
+
+
+def test_failing_terrain_keeps_the_last_ground() -> None:
+    calls = {"n": 0}
+
+    def terrain(x: float, y: float) -> float:
+        calls["n"] += 1
+        if x > 1.0:
+            raise IndexError("outside the height map")
+        return math.nan if y > 1.0 else 0.2
+
+    q = Quadrotor(DynamicsParams(), (0.0, 0.0, 0.2), 0.0, ground_height_fn=terrain)
+    assert q.ground_z() == 0.2
+    q.state.position = np.array([2.0, 0.0, 0.2])
+    assert q.ground_z() == 0.2
+    q.state.position = np.array([0.0, 2.0, 0.2])
+    assert q.ground_z() == 0.2
+    for _ in range(100):
+        q.step(np.zeros(4), DT)
+    assert q.state.on_ground and q.state.position[2] == pytest.approx(0.2)
+    assert calls["n"] > 100

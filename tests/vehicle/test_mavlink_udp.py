@@ -313,3 +313,66 @@ def test_garbage_is_counted_and_a_second_peer_is_answered(client) -> None:
     assert vehicle.stats["rx_bad"] > 0
     # The vehicle is alive and still obeys a proper command.
     assert c.command(ML.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == ML.MAV_RESULT_ACCEPTED
+
+
+def test_two_links_like_px4_sitl_and_start_origin(free_udp_port) -> None:
+    from services.world.vehicle_params import MavlinkLinkParams, VehicleParams
+    from services.world.vehicle_sim import SimVehicle
+
+    gcs_port, api_port = free_udp_port(), free_udp_port()
+    params = VehicleParams()
+    params.mavlink.local_origin = "start"
+    params.mavlink.links = [
+        MavlinkLinkParams(bind_host="127.0.0.1", remote_port=gcs_port, name="gcs"),
+        MavlinkLinkParams(bind_host="127.0.0.1", remote_port=api_port, name="onboard"),
+    ]
+    gcs, api = Client(gcs_port), Client(api_port)
+    try:
+        with SimVehicle(params, (5.0, 3.0, 1.0), 0.0) as v:
+            t = 0.0
+            deadline = time.monotonic() + 10.0
+            while time.monotonic() < deadline and not (
+                gcs.counts.get("LOCAL_POSITION_NED")
+                and api.counts.get("LOCAL_POSITION_NED")
+                and gcs.counts.get("HEARTBEAT")
+                and api.counts.get("HEARTBEAT")
+            ):
+                for _ in range(5):
+                    v.step(0.01, t)
+                    t += 0.01
+                gcs.pump(0.01)
+                api.pump(0.01)
+            assert gcs.counts.get("HEARTBEAT") and api.counts.get("HEARTBEAT")
+            # Local frame origin at the start: zero there, whatever the world position.
+            lp = gcs.last["LOCAL_POSITION_NED"]
+            assert (lp.x, lp.y, lp.z) == pytest.approx((0.0, 0.0, 0.0), abs=1e-6)
+            home = None
+            deadline = time.monotonic() + 5.0
+            while home is None and time.monotonic() < deadline:
+                for _ in range(10):
+                    v.step(0.01, t)
+                    t += 0.01
+                home = api.pump(0.02, until=lambda m: True, types={"HOME_POSITION"})
+            assert home is not None and (home.x, home.y, home.z) == pytest.approx((0, 0, 0))
+            # Separate sockets, like separate PX4 mavlink instances.
+            assert v.mavlink_addresses[0] != v.mavlink_addresses[1]
+    finally:
+        gcs.close()
+        api.close()
+
+
+def test_port_clash_is_a_clear_error() -> None:
+    from common.errors import MavlinkError
+    from services.world.vehicle_params import MavlinkLinkParams, VehicleParams
+    from services.world.vehicle_sim import SimVehicle
+
+    params = VehicleParams()
+    params.mavlink.links = [MavlinkLinkParams(bind_host="127.0.0.1", remote_port=0)]
+    with SimVehicle(params) as first:
+        port = first.mavlink_addresses[0][1]
+        clash = VehicleParams()
+        clash.mavlink.links = [
+            MavlinkLinkParams(bind_host="127.0.0.1", bind_port=port, remote_port=0, name="x")
+        ]
+        with pytest.raises(MavlinkError, match=f"cannot bind UDP 127.0.0.1:{port}"):
+            SimVehicle(clash)

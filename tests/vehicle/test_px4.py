@@ -300,3 +300,14 @@ def test_external_pose_loss_holds_then_lands() -> None:
     assert s.run(4.0, until=lambda st: st.mode == "LAND")
     assert s.run(15.0, until=lambda st: not st.armed)
     assert s.v.state.landed
+
+
+def test_offboard_loss_on_the_ground_disarmed_leaves_it_armable() -> None:
+    s = Sim()
+    s.velocity()
+    s.run(1.1)
+    assert s.ap.set_mode(FlightMode.OFFBOARD, s.t).ok  # PX4 allows OFFBOARD while disarmed
+    s.stream = None
+    s.run(6.0)
+    assert s.v.state.mode == "HOLD" and s.ap.failsafe is None
+    assert s.ap.arm(s.t).ok

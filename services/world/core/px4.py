@@ -15,7 +15,8 @@ Behaviour mirrored from PX4 (v1.14 era), simplified where noted:
 - OFFBOARD is accepted only after setpoints have streamed with no gap longer than
   ``1 / offboard_min_rate_hz`` for at least ``offboard_stream_window_s``.
 - Offboard loss: no setpoint for ``offboard_loss_timeout_s`` in OFFBOARD -> HOLD (or LAND),
-  and after ``offboard_loss_land_delay_s`` more in that failsafe hold -> LAND.
+  and after ``offboard_loss_land_delay_s`` more in that failsafe hold -> LAND.  Disarmed, it
+  only leaves OFFBOARD for HOLD (failsafes act on armed vehicles).
 - External pose loss (``require_external_pose``, PX4 flying on mocap): the pose going stale in
   flight -> HOLD (or LAND), then LAND after ``offboard_loss_land_delay_s``.  The failsafe stays
   latched until the operator picks a mode.
@@ -448,13 +449,21 @@ class Autopilot:
             and self._sp_times
             and t_s - self._sp_times[-1] > self.p.offboard_loss_timeout_s
         ) or (self.mode is FlightMode.OFFBOARD and not self._sp_times):
-            action = FlightMode.LAND if self.p.offboard_loss_action == "land" else FlightMode.HOLD
-            self._enter(action)
-            self.failsafe = "offboard_loss"
-            self._failsafe_since = t_s
-            self._say("critical", f"Failsafe: offboard control lost, {action.value.lower()}")
+            if not self.armed:
+                # Nothing to make safe on the ground: just leave OFFBOARD.
+                self._enter(FlightMode.HOLD)
+                self._say("warning", "Offboard control lost while disarmed, hold")
+            else:
+                action = (
+                    FlightMode.LAND if self.p.offboard_loss_action == "land" else FlightMode.HOLD
+                )
+                self._enter(action)
+                self.failsafe = "offboard_loss"
+                self._failsafe_since = t_s
+                self._say("critical", f"Failsafe: offboard control lost, {action.value.lower()}")
         if (
             self.failsafe in ("offboard_loss", "external_pose_loss")
+            and self.armed
             and self.mode is FlightMode.HOLD
             and t_s - self._failsafe_since >= self.p.offboard_loss_land_delay_s
         ):

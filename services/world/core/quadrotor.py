@@ -15,6 +15,7 @@ same outputs.
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -25,6 +26,8 @@ from numba import njit
 from services.world.vehicle_params import ControlParams, DynamicsParams
 
 GroundFn = Callable[[float, float], float]
+
+log = logging.getLogger(__name__)
 
 _EZ = np.array([0.0, 0.0, 1.0])
 
@@ -254,32 +257,35 @@ def _k_clip(x: float, lo: float, hi: float) -> float:
 
 
 @njit(**_NJ)
-def _k_deriv(
-    v: np.ndarray, q: np.ndarray, w: np.ndarray, wrench: np.ndarray, P: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Accelerations: linear (world), quaternion rate, angular (body)."""
-    R = _k_rot(q)
-    speed = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+def _k_rhs(y: np.ndarray, wrench: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """Time derivative of y = X[0:13] (position, velocity, quaternion, body rates) for a
+    constant rotor wrench [thrust, torque x, y, z]."""
+    dy = np.empty(13)
+    qx, qy, qz, qw = y[6], y[7], y[8], y[9]
+    # Third column of the rotation matrix: the body z axis in the world.
+    zx = 2.0 * (qx * qz + qy * qw)
+    zy = 2.0 * (qy * qz - qx * qw)
+    zz = 1.0 - 2.0 * (qx * qx + qy * qy)
+    vx, vy, vz = y[3], y[4], y[5]
+    speed = math.sqrt(vx * vx + vy * vy + vz * vz)
     m = P[P_MASS]
-    acc = np.empty(3)
-    for i in range(3):
-        drag = -P[P_DLX + i] * v[i] - P[P_DQ] * speed * v[i]
-        acc[i] = (R[i, 2] * wrench[0] + drag) / m
-    acc[2] -= P[P_G]
+    t = wrench[0]
+    dy[0], dy[1], dy[2] = vx, vy, vz
+    dy[3] = (zx * t - P[P_DLX] * vx - P[P_DQ] * speed * vx) / m
+    dy[4] = (zy * t - P[P_DLY] * vy - P[P_DQ] * speed * vy) / m
+    dy[5] = (zz * t - P[P_DLZ] * vz - P[P_DQ] * speed * vz) / m - P[P_G]
+    wx, wy, wz = y[10], y[11], y[12]
+    # q' = q * (w, 0) / 2
+    dy[6] = 0.5 * (qw * wx + qy * wz - qz * wy)
+    dy[7] = 0.5 * (qw * wy - qx * wz + qz * wx)
+    dy[8] = 0.5 * (qw * wz + qx * wy - qy * wx)
+    dy[9] = 0.5 * (-qx * wx - qy * wy - qz * wz)
     J0, J1, J2 = P[P_IXX], P[P_IYY], P[P_IZZ]
-    # tau - w x (J w) - damping
-    jw0, jw1, jw2 = J0 * w[0], J1 * w[1], J2 * w[2]
-    c0 = w[1] * jw2 - w[2] * jw1
-    c1 = w[2] * jw0 - w[0] * jw2
-    c2 = w[0] * jw1 - w[1] * jw0
-    dw = np.empty(3)
-    dw[0] = (wrench[1] - c0 - P[P_DANG] * w[0]) / J0
-    dw[1] = (wrench[2] - c1 - P[P_DANG] * w[1]) / J1
-    dw[2] = (wrench[3] - c2 - P[P_DANG] * w[2]) / J2
-    wq = np.empty(4)
-    wq[0], wq[1], wq[2], wq[3] = w[0], w[1], w[2], 0.0
-    dq = 0.5 * _k_qmul(q, wq)
-    return acc, dq, dw
+    # J w' = tau - w x (J w) - damping
+    dy[10] = (wrench[1] - (wy * J2 * wz - wz * J1 * wy) - P[P_DANG] * wx) / J0
+    dy[11] = (wrench[2] - (wz * J0 * wx - wx * J2 * wz) - P[P_DANG] * wy) / J1
+    dy[12] = (wrench[3] - (wx * J1 * wy - wy * J0 * wx) - P[P_DANG] * wz) / J2
+    return dy
 
 
 @njit(**_NJ)
@@ -303,58 +309,67 @@ def _k_dyn_step(
         c = _k_clip(c, 0.0, wmax)
         X[13 + i] += alpha * (c - X[13 + i])
         forces[i] = P[P_KF] * X[13 + i] * X[13 + i]
-    wrench = A @ forces
-    x = X[0:3].copy()
-    v = X[3:6].copy()
-    q = X[6:10].copy()
-    w = X[10:13].copy()
-    v0 = v.copy()
+    wrench = np.empty(4)
+    for r in range(4):
+        acc = 0.0
+        for k in range(4):
+            acc += A[r, k] * forces[k]
+        wrench[r] = acc
+    y = X[0:13].copy()
+    v0x, v0y, v0z = y[3], y[4], y[5]
     if P[P_EULER] == 0.0:
-        a1, q1, w1 = _k_deriv(v, q, w, wrench, P)
-        v2 = v + 0.5 * dt * a1
-        a2, q2, w2 = _k_deriv(v2, q + 0.5 * dt * q1, w + 0.5 * dt * w1, wrench, P)
-        v3 = v + 0.5 * dt * a2
-        a3, q3, w3 = _k_deriv(v3, q + 0.5 * dt * q2, w + 0.5 * dt * w2, wrench, P)
-        v4 = v + dt * a3
-        a4, q4, w4 = _k_deriv(v4, q + dt * q3, w + dt * w3, wrench, P)
-        x = x + dt / 6.0 * (v + 2 * v2 + 2 * v3 + v4)
-        v = v + dt / 6.0 * (a1 + 2 * a2 + 2 * a3 + a4)
-        q = q + dt / 6.0 * (q1 + 2 * q2 + 2 * q3 + q4)
-        w = w + dt / 6.0 * (w1 + 2 * w2 + 2 * w3 + w4)
+        k1 = _k_rhs(y, wrench, P)
+        tmp = np.empty(13)
+        for i in range(13):
+            tmp[i] = y[i] + 0.5 * dt * k1[i]
+        k2 = _k_rhs(tmp, wrench, P)
+        for i in range(13):
+            tmp[i] = y[i] + 0.5 * dt * k2[i]
+        k3 = _k_rhs(tmp, wrench, P)
+        for i in range(13):
+            tmp[i] = y[i] + dt * k3[i]
+        k4 = _k_rhs(tmp, wrench, P)
+        for i in range(13):
+            y[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
     else:
-        a1, _q1, w1 = _k_deriv(v, q, w, wrench, P)
-        v = v + dt * a1
-        w = w + dt * w1
-        x = x + dt * v
-        wq = np.empty(4)
-        wq[0], wq[1], wq[2], wq[3] = w[0], w[1], w[2], 0.0
-        q = q + dt * 0.5 * _k_qmul(q, wq)
-    q = _k_qnorm(q)
+        # Semi-implicit Euler: velocities first, positions and attitude with the new ones.
+        k1 = _k_rhs(y, wrench, P)
+        for i in range(3, 6):
+            y[i] += dt * k1[i]
+        for i in range(10, 13):
+            y[i] += dt * k1[i]
+        k2 = _k_rhs(y, wrench, P)
+        for i in range(3):
+            y[i] += dt * k2[i]
+        for i in range(6, 10):
+            y[i] += dt * k2[i]
+    q = _k_qnorm(y[6:10].copy())
     # Ground contact.
-    if x[2] > ground_z + 1e-3:
+    if y[2] > ground_z + 1e-3:
         AUX[3] = 0.0
     else:
         AUX[3] = 1.0
-        if x[2] < ground_z:
-            x[2] = ground_z
-        if v[2] < 0.0:
-            v[2] = 0.0
-        R = _k_rot(q)
-        lift = wrench[0] * R[2, 2]
+        if y[2] < ground_z:
+            y[2] = ground_z
+        if y[5] < 0.0:
+            y[5] = 0.0
+        lift = wrench[0] * (1.0 - 2.0 * (q[0] * q[0] + q[1] * q[1]))
         if P[P_FRICTION] != 0.0 and lift < P[P_MASS] * P[P_G]:
             # Resting on its legs: static friction holds it level and still.
-            v[:] = 0.0
-            w[:] = 0.0
+            y[3:6] = 0.0
+            y[10:13] = 0.0
             yaw = _k_yaw(q)
             q[0], q[1], q[2], q[3] = 0.0, 0.0, math.sin(yaw / 2.0), math.cos(yaw / 2.0)
-    X[0:3] = x
-    X[3:6] = v
-    X[6:10] = q
-    X[10:13] = w
+    y[6:10] = q
+    X[0:13] = y
+    # Accelerometer: (actual acceleration + g) in the body frame.
+    fx = (y[3] - v0x) / dt
+    fy = (y[4] - v0y) / dt
+    fz = (y[5] - v0z) / dt + P[P_G]
     R = _k_rot(q)
-    f = (v - v0) / dt
-    f[2] += P[P_G]
-    AUX[0:3] = R.T @ f
+    AUX[0] = R[0, 0] * fx + R[1, 0] * fy + R[2, 0] * fz
+    AUX[1] = R[0, 1] * fx + R[1, 1] * fy + R[2, 1] * fz
+    AUX[2] = R[0, 2] * fx + R[1, 2] * fy + R[2, 2] * fz
 
 
 @njit(**_NJ)
@@ -778,11 +793,13 @@ class Quadrotor:
             raise ValueError(f"start pose must be finite, got {pos}, yaw {yaw_rad}")
         ground_z = float(pos[2])
         self.ground_height_fn: GroundFn = ground_height_fn or (lambda _x, _y: ground_z)
+        self._last_ground_z = ground_z
+        self._ground_failed = False
         self.state = RigidBodyState()
         self.state.position = pos
         self.state.orientation_xyzw = quat_from_yaw(yaw_rad)
         self.state.specific_force_mps2 = np.array([0.0, 0.0, params.gravity_mps2])
-        self.state.on_ground = pos[2] <= self.ground_height_fn(pos[0], pos[1]) + 1e-3
+        self.state.on_ground = pos[2] <= self.ground_z() + 1e-3
         self.alloc = allocation_matrix(params)
         self.alloc_inv = np.linalg.inv(self.alloc)
         self.packed = _pack_dynamics(params)
@@ -798,10 +815,28 @@ class Quadrotor:
         return self.p.mass_kg * self.p.gravity_mps2
 
     def ground_z(self) -> float:
-        """Terrain height under the vehicle now, m (NaN/inf from the terrain: -inf, no ground)."""
+        """Terrain height under the vehicle now, m.
+
+        A terrain function that fails or answers NaN/inf (e.g. outside its map) keeps the last
+        good height: the vehicle neither falls through the world nor stops the simulation.
+        """
         s = self.state
-        gz = float(self.ground_height_fn(float(s.position[0]), float(s.position[1])))
-        return gz if math.isfinite(gz) else -math.inf
+        try:
+            gz = float(self.ground_height_fn(float(s.position[0]), float(s.position[1])))
+        except Exception as exc:  # the terrain is someone else's code; never stop the physics
+            if not self._ground_failed:
+                log.warning(
+                    "ground height at %s failed (%s); keeping %.3f",
+                    s.position,
+                    exc,
+                    self._last_ground_z,
+                )
+            self._ground_failed = True
+            return self._last_ground_z
+        if not math.isfinite(gz):
+            return self._last_ground_z
+        self._last_ground_z = gz
+        return gz
 
     def step(self, rotor_cmd_radps: np.ndarray, dt_s: float) -> None:
         """Advance the state by ``dt_s`` seconds with rotor speed commands (4,) rad/s."""
@@ -956,3 +991,22 @@ def run_substeps(
         quad.alloc_inv,
         quad.ground_z(),
     )
+
+
+def warm_up() -> float:
+    """Compile (or load from the on-disk cache) every kernel now; returns the seconds it took.
+
+    A cold compile takes ~10-20 s on a loaded 2-core machine, a cached load well under a
+    second: call this in setup steps (CI, images) or before a service declares itself alive.
+    """
+    import time
+
+    t0 = time.perf_counter()
+    params = DynamicsParams()
+    quad = Quadrotor(params)
+    ctl = CascadedController(params, ControlParams())
+    sp = ControlSetpoint(kind="trajectory", velocity_mps=np.array([0.0, 0.0, 1.0]))
+    run_substeps(quad, ctl, sp, 2, 0.004)
+    quad.step(ctl.update(quad.state, sp, 0.004), 0.004)
+    ctl.mixer.mix(10.0, np.zeros(3))
+    return time.perf_counter() - t0
