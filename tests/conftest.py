@@ -66,3 +66,21 @@ def env() -> dict[str, str]:
     e["PYTHONPATH"] = str(REPO) + os.pathsep + e.get("PYTHONPATH", "")
     e["PYTHONUNBUFFERED"] = "1"
     return e
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Compile numba kernels once, into their on-disk cache, before any test starts a service.
+
+    Services started as subprocesses then load the cached machine code instead of compiling
+    inside their start-up deadlines.
+    """
+    import importlib
+
+    for module in ("services.world.core.quadrotor", "services.mapper.core"):
+        try:
+            mod = importlib.import_module(module)
+        except ImportError:
+            continue
+        warm = getattr(mod, "warm_up", None)
+        if callable(warm):
+            warm()
