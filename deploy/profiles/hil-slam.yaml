@@ -16,14 +16,34 @@ hosts:
 mission:
   takeoff_altitude_m: 1.2
 services:
-  labsim: {host: lab}
+  labsim:
+    host: lab
+    params:
+      # The drone starts where the lab-pillars scene starts; PX4 fusing mocap refuses to arm
+      # without it and holds, then lands, when it stops (as on the real vehicle).
+      start_position_m: [-3.0, 0.0, 0.0]
+      room_size_m: [8.0, 6.0, 3.0]
+      vehicle:
+        autopilot: {require_external_pose: true}
   mocap: {host: ground}
   world:
     host: ground
     params: {scene: lab-pillars}
   slam: {host: ground}
   mapper: {host: ground}
-  explorer: {host: ground}
-  global_planner: {host: ground}
+  explorer:
+    host: ground
+    # Explore the lab footprint only (8 x 6 m room, 0.5 m margin to the walls).
+    params: {world_size_m: [7.0, 5.0], world_center_m: [0.0, 0.0], z_min_m: 0.8, z_max_m: 1.6}
+  global_planner:
+    host: ground
+    params: {bounds_min_m: [-3.7, -2.7], bounds_max_m: [3.7, 2.7], z_min_m: 0.6, z_max_m: 2.0}
   local_planner: {host: ground}
-  onboard: {host: onboard}
+  onboard:
+    host: onboard
+    # The autopilot fuses the mocap pose (PX4 EKF2 vision fusion), like on the real vehicle.
+    params:
+      forward_pose: true
+      takeoff_altitude_m: 1.2
+      geofence_min_m: [-3.8, -2.8, -0.5]
+      geofence_max_m: [3.8, 2.8, 2.6]
