@@ -108,6 +108,9 @@ def _run(profile: str, sets: list[str], router: str | None, run_dir: Path | None
     prof = load_profile(profile, sets=sets)
     stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
     out = Path(run_dir or REPO_ROOT / "runs" / f"{stamp}-{prof.name}")
+    if "mapper" in prof.enabled_services():
+        # Each run maps from scratch into its own directory (snapshots + crash journal).
+        sets = [*sets, f"services.mapper.params.data_dir={out / 'mapper'}"]
     extra: dict[str, list[str]] = {}
     if speed is not None and "world" in prof.enabled_services():
         extra["world"] = ["--speed", str(speed)]

@@ -1,0 +1,759 @@
+"""MAVLink adapter of the onboard service: the only module that speaks MAVLink (and NED).
+
+It keeps one pymavlink connection to the autopilot and runs three threads:
+
+- *rx*: reads every message (deadline 0.1 s per read), tracks the autopilot's HEARTBEAT
+  (armed flag, custom mode), COMMAND_ACK, EXTENDED_SYS_STATE and LOCAL_POSITION_NED;
+- *heartbeat*: our own HEARTBEAT (onboard controller) at ``heartbeat_rate_hz``;
+- *actions*: arming / mode switch / land / disarm requests, each a sequence of COMMAND_LONGs
+  whose COMMAND_ACK is awaited with a deadline and retried, so the control loop never blocks.
+
+Protocols:
+
+- PX4 OFFBOARD: setpoints must already stream (the state machine streams zero velocity while
+  ARMING); MAV_CMD_DO_SET_MODE with ``MAV_MODE_FLAG_CUSTOM_MODE_ENABLED`` and PX4 custom main
+  mode 6 (OFFBOARD); MAV_CMD_COMPONENT_ARM_DISARM; both acks checked, then the HEARTBEAT must
+  show armed + OFFBOARD.  Land: MAV_CMD_NAV_LAND, falling back to the AUTO.LAND mode.
+- ArduPilot GUIDED (``autopilot="ardupilot"``): mode GUIDED (4), arm, MAV_CMD_NAV_TAKEOFF
+  (ArduPilot does not climb on velocity setpoints from the ground); velocity setpoints are held
+  back until the take-off reached 90 % of its height.  Land: mode LAND (9).
+
+Frames: the service speaks ENU/FLU; this module converts to NED/FRD for the wire
+(``x_ned = y_enu``, ``y_ned = x_enu``, ``z_ned = -z_enu``; yaw rate sign flips).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import queue
+import select
+import socket
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+# Only the MAVLink 2 "common" dialect, not pymavlink.mavutil: mavutil drags in every dialect
+# (~8 MB more resident on a 1 GB board) and a per-message bookkeeping we do not need.
+from pymavlink.dialects.v20 import common as mav
+
+from common.errors import ConfigError, MavlinkError
+from services.onboard.core.connection import parse_connection
+from services.onboard.core.machine import AutopilotIn
+
+__all__ = ["MavlinkLink", "parse_connection"]
+
+log = logging.getLogger(__name__)
+
+#: type_mask of SET_POSITION_TARGET_LOCAL_NED: use velocity and yaw rate, ignore the rest.
+VELOCITY_YAWRATE_MASK = (
+    mav.POSITION_TARGET_TYPEMASK_X_IGNORE | mav.POSITION_TARGET_TYPEMASK_Y_IGNORE
+    | mav.POSITION_TARGET_TYPEMASK_Z_IGNORE | mav.POSITION_TARGET_TYPEMASK_AX_IGNORE
+    | mav.POSITION_TARGET_TYPEMASK_AY_IGNORE | mav.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+    | mav.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+)
+
+PX4_MAIN_MODES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
+                  7: "STABILIZED", 8: "RATTITUDE"}
+PX4_AUTO_SUB_MODES = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND",
+                      8: "FOLLOW_TARGET", 9: "PRECLAND"}
+PX4_OFFBOARD = 6
+PX4_AUTO, PX4_AUTO_LAND = 4, 6
+APM_COPTER_MODES = {0: "STABILIZE", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER",
+                    6: "RTL", 9: "LAND", 16: "POSHOLD", 17: "BRAKE"}
+APM_GUIDED, APM_LAND = 4, 9
+
+#: Telemetry the onboard does not use (it navigates on the Zenoh pose): muted on our link.
+MUTED_STREAMS = (
+    mav.MAVLINK_MSG_ID_HIGHRES_IMU, mav.MAVLINK_MSG_ID_ATTITUDE,
+    mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, mav.MAVLINK_MSG_ID_ALTITUDE,
+    mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+)
+
+#: Pause before retrying a command the autopilot temporarily rejected (s).
+TEMP_REJECT_BACKOFF_S = 0.4
+
+_ACK_FINAL_FAIL = {mav.MAV_RESULT_DENIED: "denied", mav.MAV_RESULT_UNSUPPORTED: "unsupported",
+                   mav.MAV_RESULT_FAILED: "failed"}
+_ACK_NAMES = {mav.MAV_RESULT_ACCEPTED: "accepted",
+              mav.MAV_RESULT_TEMPORARILY_REJECTED: "temporarily rejected",
+              mav.MAV_RESULT_IN_PROGRESS: "in progress", **_ACK_FINAL_FAIL}
+
+# ENU <-> NED for vectors, FLU <-> FRD for bodies.
+_T_ENU_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+_F_FLU_FRD = np.diag([1.0, -1.0, -1.0])
+
+
+def enu_to_ned(v: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    """(3,) vector ENU -> NED."""
+    return _T_ENU_NED @ np.asarray(v, dtype=float)
+
+
+def quat_to_matrix(q_xyzw: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    """(4,) unit quaternion (x, y, z, w) -> (3, 3) rotation matrix."""
+    x, y, z, w = (float(c) for c in q_xyzw)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def enu_flu_to_ned_frd_euler(q_xyzw: npt.ArrayLike) -> tuple[float, float, float]:
+    """Body FLU -> world ENU orientation as (roll, pitch, yaw) rad of body FRD -> world NED."""
+    r = _T_ENU_NED @ quat_to_matrix(q_xyzw) @ _F_FLU_FRD
+    roll = math.atan2(r[2, 1], r[2, 2])
+    pitch = -math.asin(max(-1.0, min(1.0, r[2, 0])))
+    yaw = math.atan2(r[1, 0], r[0, 0])
+    return roll, pitch, yaw
+
+
+def decode_mode(autopilot: str, custom_mode: int) -> str:
+    """Human name of a HEARTBEAT custom mode."""
+    if autopilot == "ardupilot":
+        return APM_COPTER_MODES.get(custom_mode, f"MODE_{custom_mode}")
+    main = (custom_mode >> 16) & 0xFF
+    sub = (custom_mode >> 24) & 0xFF
+    name = PX4_MAIN_MODES.get(main, f"MAIN_{main}")
+    if main == PX4_AUTO:
+        name += "." + PX4_AUTO_SUB_MODES.get(sub, str(sub))
+    return name
+
+
+class Transport:
+    """Byte transport under the MAVLink parser: ``read(timeout_s)``, ``write``, ``close``."""
+
+    def read(self, timeout_s: float) -> bytes:
+        raise NotImplementedError
+
+    def write(self, data: bytes) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def accept_peer(self) -> None:
+        """The last datagram came from the autopilot: reply there from now on."""
+
+
+class UdpTransport(Transport):
+    """UDP: ``listen`` binds HOST:PORT and replies to the autopilot's address once it has
+    sent a HEARTBEAT (a stray datagram cannot redirect us); otherwise sends to HOST:PORT."""
+
+    def __init__(self, host: str, port: int, listen: bool) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            if listen:
+                self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                self.sock.bind((host, port))
+                self.remote: tuple[str, int] | None = None
+            else:
+                self.remote = (socket.gethostbyname(host), port)
+        except OSError:
+            self.sock.close()
+            raise
+        self.sock.setblocking(False)
+        self._last_from: tuple[str, int] | None = None
+
+    def read(self, timeout_s: float) -> bytes:
+        r, _, _ = select.select([self.sock], [], [], timeout_s)
+        if not r:
+            return b""
+        try:
+            data, addr = self.sock.recvfrom(65535)
+        except (BlockingIOError, InterruptedError):
+            return b""
+        except ConnectionRefusedError:
+            return b""  # ICMP port unreachable from an earlier send: the peer is not up yet
+        self._last_from = (str(addr[0]), int(addr[1]))
+        return data
+
+    def accept_peer(self) -> None:
+        if self._last_from is not None and self._last_from != self.remote:
+            log.info("autopilot at %s:%d", *self._last_from)
+            self.remote = self._last_from
+
+    def write(self, data: bytes) -> None:
+        if self.remote is not None:
+            try:
+                self.sock.sendto(data, self.remote)
+            except (BlockingIOError, ConnectionRefusedError):
+                pass  # a full buffer or an absent peer: like a lost datagram
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class TcpTransport(Transport):
+    """TCP client (e.g. an autopilot simulator or a telemetry bridge)."""
+
+    def __init__(self, host: str, port: int, timeout_s: float = 5.0) -> None:
+        self.sock = socket.create_connection((host, port), timeout=timeout_s)
+        self.sock.settimeout(timeout_s)
+
+    def read(self, timeout_s: float) -> bytes:
+        r, _, _ = select.select([self.sock], [], [], timeout_s)
+        if not r:
+            return b""
+        data = self.sock.recv(65535)
+        if not data:
+            raise OSError("TCP connection closed by the autopilot side")
+        return data
+
+    def write(self, data: bytes) -> None:
+        self.sock.sendall(data)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class SerialTransport(Transport):
+    """A serial port in raw 8N1 mode via termios (no pyserial on the vehicle)."""
+
+    def __init__(self, device: str, baud: int, write_timeout_s: float = 0.5) -> None:
+        import termios
+
+        speed = getattr(termios, f"B{baud}", None)
+        if speed is None:
+            raise ConfigError(f"baud rate {baud} is not supported by this system")
+        self.fd = os.open(device, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        try:
+            attrs = termios.tcgetattr(self.fd)
+            attrs[0] = 0  # iflag: no translation, no flow control
+            attrs[1] = 0  # oflag: raw output
+            attrs[2] = termios.CS8 | termios.CREAD | termios.CLOCAL
+            attrs[3] = 0  # lflag: no echo, no canonical mode, no signals
+            attrs[4] = attrs[5] = speed
+            attrs[6][termios.VMIN] = 0
+            attrs[6][termios.VTIME] = 0
+            termios.tcsetattr(self.fd, termios.TCSANOW, attrs)
+        except (OSError, termios.error):
+            os.close(self.fd)
+            raise
+        self.write_timeout_s = write_timeout_s
+
+    def read(self, timeout_s: float) -> bytes:
+        r, _, _ = select.select([self.fd], [], [], timeout_s)
+        if not r:
+            return b""
+        try:
+            return os.read(self.fd, 4096)
+        except BlockingIOError:
+            return b""
+
+    def write(self, data: bytes) -> None:
+        view = memoryview(data)
+        deadline = time.monotonic() + self.write_timeout_s
+        while view:
+            try:
+                n = os.write(self.fd, view)
+                view = view[n:]
+            except BlockingIOError:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise OSError(f"serial write timed out ({len(view)} bytes left)") from None
+                select.select([], [self.fd], [], left)
+
+    def close(self) -> None:
+        os.close(self.fd)
+
+
+def open_transport(connection: str) -> Transport:
+    """Open the transport a connection string names (raises :class:`MavlinkError`)."""
+    kind, args = parse_connection(connection)
+    try:
+        if kind in ("udpin", "udpout"):
+            return UdpTransport(args[0], args[1], listen=kind == "udpin")
+        if kind == "tcp":
+            return TcpTransport(args[0], args[1])
+        return SerialTransport(args[0], args[1])
+    except OSError as exc:
+        raise MavlinkError(f"cannot open MAVLink connection {connection!r}: {exc}") from exc
+
+
+class _Writer:
+    """File-like sink pymavlink's encoder writes packed messages to."""
+
+    def __init__(self) -> None:
+        self.transport: Transport | None = None
+
+    def write(self, data: bytes) -> None:
+        if self.transport is not None:
+            self.transport.write(bytes(data))
+
+
+@dataclass
+class LinkStats:
+    """Counters of the link (read by the service, tests and the benchmark)."""
+
+    heartbeats_rx: int = 0
+    heartbeats_tx: int = 0
+    setpoints_tx: int = 0
+    setpoints_dropped: int = 0
+    vision_tx: int = 0
+    acks_rx: int = 0
+    bad_packets: int = 0
+    send_errors: int = 0
+    last_setpoint_wall: float = 0.0
+
+
+class MavlinkLink:
+    """A MAVLink link to one autopilot.
+
+    Parameters
+    ----------
+    connection
+        See :func:`parse_connection`.
+    autopilot
+        ``"px4"`` or ``"ardupilot"``.
+    source_system, source_component
+        Our ids (191: onboard computer).
+    heartbeat_rate_hz, heartbeat_timeout_s
+        Our HEARTBEAT rate; the autopilot is lost after this long without one.
+    ack_timeout_s, retries
+        Deadline per COMMAND_ACK and tries per command.
+    mute_telemetry
+        Ask the autopilot to stop the streams in :data:`MUTED_STREAMS` on this link.
+    """
+
+    def __init__(self, connection: str, autopilot: str = "px4", source_system: int = 1,
+                 source_component: int = 191, heartbeat_rate_hz: float = 1.0,
+                 heartbeat_timeout_s: float = 3.0, ack_timeout_s: float = 1.5,
+                 retries: int = 3, mute_telemetry: bool = True) -> None:
+        if autopilot not in ("px4", "ardupilot"):
+            raise ConfigError(f"autopilot must be px4 or ardupilot, got {autopilot!r}")
+        parse_connection(connection)  # fail early on a malformed string
+        self.connection = connection
+        self.autopilot = autopilot
+        self.source_system = source_system
+        self.source_component = source_component
+        self.heartbeat_period_s = 1.0 / heartbeat_rate_hz
+        self.heartbeat_timeout_s = heartbeat_timeout_s
+        self.ack_timeout_s = ack_timeout_s
+        self.retries = retries
+        self.stats = LinkStats()
+        self._transport: Transport | None = None
+        self._writer = _Writer()
+        # Separate encoder and parser objects: sending (any thread, under _send_lock) and
+        # parsing (rx thread) then share no state.
+        self._enc = mav.MAVLink(self._writer, srcSystem=source_system,
+                                srcComponent=source_component)
+        self._parser = mav.MAVLink(None)
+        self._parser.robust_parsing = True
+        self.mute_telemetry = mute_telemetry
+        self._send_lock = threading.Lock()
+        self._cond = threading.Condition()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._actions: queue.Queue[tuple[str, dict[str, Any]]] = queue.Queue(maxsize=16)
+        self._t0 = time.monotonic()
+        # autopilot state (guarded by _cond)
+        self._target_system = 0
+        self._target_component = 0
+        self._hb_mono: float | None = None
+        self._armed = False
+        self._custom_mode = 0
+        self._landed_state: int | None = None
+        self._local_z_ned: float | None = None
+        self._acks: dict[int, tuple[int, float]] = {}
+        self._engage_error: str | None = None
+        self._land_error: str | None = None
+        self._hold_setpoints_until: float = 0.0
+        self._takeoff_target_z_ned: float | None = None
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def open(self) -> MavlinkLink:
+        """Open the port and start the threads (does not wait for the autopilot)."""
+        if self._transport is not None:
+            return self
+        self._transport = open_transport(self.connection)
+        self._writer.transport = self._transport
+        self._stop.clear()
+        for name, fn in (("mav-rx", self._rx_loop), ("mav-hb", self._hb_loop),
+                         ("mav-act", self._action_loop)):
+            t = threading.Thread(target=fn, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
+        log.info("MAVLink link %s open (%s)", self.connection, self.autopilot)
+        return self
+
+    def close(self) -> None:
+        """Stop the threads and close the port; safe to call twice."""
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=2.0)
+        self._threads.clear()
+        tr, self._transport = self._transport, None
+        self._writer.transport = None
+        if tr is not None:
+            try:
+                tr.close()
+            except OSError as exc:
+                log.debug("closing MAVLink: %s", exc)
+
+    def __enter__(self) -> MavlinkLink:
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def wait_heartbeat(self, timeout_s: float) -> bool:
+        """Block until the autopilot's HEARTBEAT is seen (or the deadline passes)."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self._hb_mono is None:
+                left = deadline - time.monotonic()
+                if left <= 0 or self._stop.is_set():
+                    return False
+                self._cond.wait(min(left, 0.1))
+        return True
+
+    # ------------------------------------------------------------------ status
+
+    @property
+    def connected(self) -> bool:
+        hb = self._hb_mono
+        return hb is not None and time.monotonic() - hb < self.heartbeat_timeout_s
+
+    @property
+    def mode(self) -> str:
+        return decode_mode(self.autopilot, self._custom_mode) if self._hb_mono else ""
+
+    def _in_offboard(self) -> bool:
+        if self.autopilot == "ardupilot":
+            return self._custom_mode == APM_GUIDED
+        return (self._custom_mode >> 16) & 0xFF == PX4_OFFBOARD
+
+    def status(self) -> AutopilotIn:
+        """Snapshot for the state machine."""
+        with self._cond:
+            landed: bool | None = None
+            if self._landed_state is not None and self._landed_state != \
+                    mav.MAV_LANDED_STATE_UNDEFINED:
+                landed = self._landed_state == mav.MAV_LANDED_STATE_ON_GROUND
+            return AutopilotIn(
+                connected=self.connected, armed=self._armed, offboard=self._in_offboard(),
+                landed=landed, mode=self.mode, engage_error=self._engage_error,
+                land_error=self._land_error,
+            )
+
+    # ------------------------------------------------------------------ streams
+
+    def _time_boot_ms(self) -> int:
+        return int((time.monotonic() - self._t0) * 1000) & 0xFFFFFFFF
+
+    def _send(self, fn_name: str, *args: Any) -> bool:
+        if self._transport is None:
+            return False
+        try:
+            with self._send_lock:
+                getattr(self._enc, fn_name)(*args)
+            return True
+        except Exception as exc:  # OSError from the socket/serial, struct errors from values
+            self.stats.send_errors += 1
+            log.warning("MAVLink %s send failed: %s", fn_name, exc)
+            return False
+
+    def send_velocity(self, velocity_enu_mps: npt.ArrayLike, yaw_rate_enu_radps: float) -> bool:
+        """Stream one velocity setpoint: (3,) m/s ENU and a yaw rate rad/s (CCW positive)."""
+        if self.autopilot == "ardupilot" and self._hold_setpoints():
+            self.stats.setpoints_dropped += 1
+            return False
+        v = enu_to_ned(velocity_enu_mps)
+        ok = self._send("set_position_target_local_ned_send", self._time_boot_ms(),
+                        self._target_system, self._target_component, mav.MAV_FRAME_LOCAL_NED,
+                        VELOCITY_YAWRATE_MASK, 0.0, 0.0, 0.0, float(v[0]), float(v[1]),
+                        float(v[2]), 0.0, 0.0, 0.0, 0.0, -float(yaw_rate_enu_radps))
+        if ok:
+            self.stats.setpoints_tx += 1
+            self.stats.last_setpoint_wall = time.time()
+        return ok
+
+    def _hold_setpoints(self) -> bool:
+        # ArduPilot's guided take-off is overridden by velocity targets: hold them back
+        # until the climb is nearly done (or its deadline passed).
+        with self._cond:
+            if self._takeoff_target_z_ned is None:
+                return False
+            if time.monotonic() > self._hold_setpoints_until:
+                self._takeoff_target_z_ned = None
+                return False
+            z = self._local_z_ned
+            if z is not None and z <= 0.9 * self._takeoff_target_z_ned:
+                self._takeoff_target_z_ned = None
+                return False
+            return True
+
+    def send_vision(self, position_enu_m: npt.ArrayLike, orientation_xyzw: npt.ArrayLike,
+                    stamp_s: float | None = None) -> bool:
+        """Forward a pose (m ENU, quaternion FLU->ENU) as VISION_POSITION_ESTIMATE (NED/FRD)."""
+        p = enu_to_ned(position_enu_m)
+        roll, pitch, yaw = enu_flu_to_ned_frd_euler(orientation_xyzw)
+        t = time.monotonic() - self._t0 if stamp_s is None else stamp_s
+        ok = self._send("vision_position_estimate_send", int(t * 1e6), float(p[0]), float(p[1]),
+                        float(p[2]), roll, pitch, yaw)
+        if ok:
+            self.stats.vision_tx += 1
+        return ok
+
+    # ------------------------------------------------------------------ threads
+
+    def _hb_loop(self) -> None:
+        while not self._stop.wait(self.heartbeat_period_s):
+            if self._send("heartbeat_send", mav.MAV_TYPE_ONBOARD_CONTROLLER,
+                          mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE):
+                self.stats.heartbeats_tx += 1
+
+    def _rx_loop(self) -> None:
+        failing = False
+        while not self._stop.is_set():
+            tr = self._transport
+            if tr is None:
+                return
+            try:
+                data = tr.read(0.1)
+            except OSError as exc:  # a broken serial port or socket: count, keep trying
+                self.stats.bad_packets += 1
+                if not failing:
+                    log.warning("MAVLink receive failed: %s (retrying every 0.2 s)", exc)
+                failing = True
+                self._stop.wait(0.2)
+                continue
+            if failing:
+                log.info("MAVLink receive works again")
+                failing = False
+            if not data:
+                continue
+            try:
+                msgs = self._parser.parse_buffer(data) or []
+            except Exception as exc:  # pymavlink raises assorted errors on hostile bytes
+                self.stats.bad_packets += 1
+                log.debug("MAVLink garbage: %s", exc)
+                continue
+            for msg in msgs:
+                try:
+                    self._handle(msg)
+                except (AttributeError, TypeError, ValueError) as exc:
+                    self.stats.bad_packets += 1
+                    log.warning("MAVLink %s rejected: %s", msg.get_type(), exc)
+
+    def _handle(self, msg: Any) -> None:
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            self.stats.bad_packets += 1
+            return
+        if kind == "HEARTBEAT":
+            if msg.type in (mav.MAV_TYPE_GCS, mav.MAV_TYPE_ONBOARD_CONTROLLER) or \
+                    msg.autopilot == mav.MAV_AUTOPILOT_INVALID:
+                return  # another ground station or companion, not the autopilot
+            if self._transport is not None:
+                self._transport.accept_peer()
+            with self._cond:
+                first = self._hb_mono is None
+                self._hb_mono = time.monotonic()
+                self._target_system = msg.get_srcSystem()
+                self._target_component = msg.get_srcComponent()
+                self._armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+                self._custom_mode = int(msg.custom_mode)
+                self.stats.heartbeats_rx += 1
+                self._cond.notify_all()
+            if first:
+                log.info("autopilot %d/%d up: %s, %s", self._target_system,
+                         self._target_component, self.mode,
+                         "armed" if self._armed else "disarmed")
+                if self.mute_telemetry:
+                    self.request("mute")
+            return
+        if kind == "COMMAND_ACK":
+            ts = int(getattr(msg, "target_system", 0) or 0)
+            tc = int(getattr(msg, "target_component", 0) or 0)
+            if (ts and ts != self.source_system) or (tc and tc != self.source_component):
+                return  # the answer to another client's command on the same link
+            with self._cond:
+                self._acks[int(msg.command)] = (int(msg.result), time.monotonic())
+                self.stats.acks_rx += 1
+                self._cond.notify_all()
+            return
+        if kind == "EXTENDED_SYS_STATE":
+            with self._cond:
+                self._landed_state = int(msg.landed_state)
+            return
+        if kind == "LOCAL_POSITION_NED":
+            with self._cond:
+                self._local_z_ned = float(msg.z)
+            return
+        if kind == "STATUSTEXT":
+            log.info("autopilot: %s", getattr(msg, "text", ""))
+
+    # ------------------------------------------------------------------ commands
+
+    def command(self, command: int, *params: float, timeout_s: float | None = None) -> int:
+        """Send COMMAND_LONG and wait for its COMMAND_ACK (retrying); return the MAV_RESULT.
+
+        Raises
+        ------
+        MavlinkError
+            No ack within ``retries`` x ``timeout_s``, or no autopilot.
+        """
+        if not self.connected:
+            raise MavlinkError(f"command {command}: no autopilot heartbeat")
+        p = [float(x) for x in params] + [0.0] * (7 - len(params))
+        timeout_s = self.ack_timeout_s if timeout_s is None else timeout_s
+        last = None
+        for attempt in range(self.retries):
+            sent = time.monotonic()
+            self._send("command_long_send", self._target_system, self._target_component,
+                       command, attempt, *p)
+            deadline = sent + timeout_s
+            with self._cond:
+                while True:
+                    ack = self._acks.get(command)
+                    if ack is not None and ack[1] >= sent:
+                        result = ack[0]
+                        if result == mav.MAV_RESULT_IN_PROGRESS:
+                            last = result
+                            deadline = max(deadline, time.monotonic() + timeout_s)
+                        elif result == mav.MAV_RESULT_TEMPORARILY_REJECTED:
+                            last = result
+                            # e.g. OFFBOARD before the stream counts: give it a moment.
+                            self._cond.wait(TEMP_REJECT_BACKOFF_S)
+                            break
+                        else:
+                            return result
+                    left = deadline - time.monotonic()
+                    if left <= 0 or self._stop.is_set():
+                        break
+                    self._cond.wait(min(left, 0.05))
+            if self._stop.is_set():
+                break
+            log.debug("command %d: attempt %d got %s", command, attempt + 1,
+                      "no ack" if last is None else _ACK_NAMES.get(last, last))
+        if last is not None:
+            return last
+        raise MavlinkError(f"command {command}: no COMMAND_ACK after {self.retries} tries of "
+                           f"{timeout_s:.1f} s")
+
+    def _expect(self, what: str, command: int, *params: float) -> None:
+        result = self.command(command, *params)
+        if result != mav.MAV_RESULT_ACCEPTED:
+            raise MavlinkError(f"{what} {_ACK_NAMES.get(result, str(result))} "
+                               f"(COMMAND_ACK {result})")
+
+    def _wait_heartbeat_state(self, what: str, pred: Any, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while not pred():
+                left = deadline - time.monotonic()
+                if left <= 0 or self._stop.is_set():
+                    raise MavlinkError(f"{what}: HEARTBEAT did not confirm within "
+                                       f"{timeout_s:.1f} s (mode {self.mode}, "
+                                       f"{'armed' if self._armed else 'disarmed'})")
+                self._cond.wait(min(left, 0.05))
+
+    def set_mode(self, what: str, custom_main: int, custom_sub: int = 0) -> None:
+        """MAV_CMD_DO_SET_MODE with a custom mode (PX4: main/sub mode; ArduPilot: mode number)."""
+        self._expect(f"mode {what}", mav.MAV_CMD_DO_SET_MODE,
+                     mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, custom_main, custom_sub)
+
+    def arm(self, arm: bool = True) -> None:
+        """Arm (or disarm) with the ack checked and the HEARTBEAT confirming."""
+        self._expect("arm" if arm else "disarm", mav.MAV_CMD_COMPONENT_ARM_DISARM,
+                     1.0 if arm else 0.0)
+        self._wait_heartbeat_state("arm" if arm else "disarm", lambda: self._armed == arm,
+                                   self.ack_timeout_s * 2)
+
+    def engage(self, takeoff_altitude_m: float = 1.5) -> None:
+        """Blocking: switch to OFFBOARD/GUIDED and arm (ArduPilot: and take off)."""
+        if self.autopilot == "px4":
+            self.set_mode("OFFBOARD", PX4_OFFBOARD)
+            self._wait_heartbeat_state("OFFBOARD", self._in_offboard, self.ack_timeout_s * 2)
+            self.arm(True)
+        else:
+            self.set_mode("GUIDED", APM_GUIDED)
+            self._wait_heartbeat_state("GUIDED", self._in_offboard, self.ack_timeout_s * 2)
+            self.arm(True)
+            with self._cond:
+                self._takeoff_target_z_ned = -abs(takeoff_altitude_m)
+                self._hold_setpoints_until = time.monotonic() + 20.0
+            self._expect("take-off", mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, 0, 0,
+                         takeoff_altitude_m)
+
+    def land(self) -> None:
+        """Blocking: command the autopilot's own landing."""
+        if self.autopilot == "ardupilot":
+            self.set_mode("LAND", APM_LAND)
+            return
+        try:
+            self._expect("land", mav.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan,
+                         math.nan)
+        except MavlinkError as exc:
+            log.warning("NAV_LAND refused (%s): switching to AUTO.LAND", exc)
+            self.set_mode("AUTO.LAND", PX4_AUTO, PX4_AUTO_LAND)
+
+    def mute_streams(self) -> None:
+        """Ask the autopilot to stop streams the onboard never reads, on this link only.
+
+        PX4 applies MAV_CMD_SET_MESSAGE_INTERVAL to the link it arrives on, so a GCS or MAVSDK
+        on another link is unaffected; on a slow board this is most of the rx CPU.  A refusal
+        is harmless (logged).
+        """
+        for msg_id in MUTED_STREAMS:
+            try:
+                result = self.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, -1,
+                                      timeout_s=min(self.ack_timeout_s, 0.5))
+            except MavlinkError as exc:
+                log.info("cannot mute message %d: %s", msg_id, exc)
+                return
+            if result != mav.MAV_RESULT_ACCEPTED:
+                log.info("autopilot keeps streaming message %d (%s)", msg_id,
+                         _ACK_NAMES.get(result, result))
+
+    # ------------------------------------------------------------------ async requests
+
+    def request(self, action: str, **kw: Any) -> None:
+        """Queue ``engage``, ``land`` or ``disarm`` for the action thread (non-blocking)."""
+        with self._cond:
+            if action == "engage":
+                self._engage_error = None
+            elif action == "land":
+                self._land_error = None
+        try:
+            self._actions.put_nowait((action, kw))
+        except queue.Full:
+            log.error("MAVLink action queue full: %s dropped", action)
+            with self._cond:
+                if action == "engage":
+                    self._engage_error = "action queue full"
+                elif action == "land":
+                    self._land_error = "action queue full"
+
+    def _action_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                action, kw = self._actions.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            try:
+                if action == "engage":
+                    self.engage(**kw)
+                elif action == "land":
+                    self.land()
+                elif action == "disarm":
+                    self.arm(False)
+                elif action == "mute":
+                    self.mute_streams()
+                log.info("%s done (mode %s, %s)", action, self.mode,
+                         "armed" if self._armed else "disarmed")
+            except MavlinkError as exc:
+                log.warning("%s failed: %s", action, exc)
+                with self._cond:
+                    if action == "engage":
+                        self._engage_error = str(exc)
+                    elif action == "land":
+                        self._land_error = str(exc)
