@@ -20,4 +20,7 @@ services:
   explorer: {host: ground}
   global_planner: {host: ground}
   local_planner: {host: ground}
-  onboard: {host: onboard}
+  onboard:
+    host: onboard
+    # A real flight controller on the companion computer's serial port, fusing the SLAM pose.
+    params: {connection: "/dev/ttyUSB0,921600", forward_pose: true}

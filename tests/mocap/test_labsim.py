@@ -169,6 +169,9 @@ def test_emulated_drone_flies_over_mavlink_and_mocap_sees_it() -> None:
         "services.labsim.params.start_position_m=[1.0, -1.0, 0.0]",
         "services.labsim.params.start_yaw_rad=1.0",
         "services.labsim.params.rate_hz=120",
+        # This client sends no vision pose; the hil profile's EKF-fusion requirement is
+        # exercised by the hil end-to-end test, where the onboard forwards the mocap pose.
+        "services.labsim.params.vehicle.autopilot.require_external_pose=false",
     ]
     stop = threading.Event()
     errors: list[BaseException] = []
