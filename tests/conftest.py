@@ -81,6 +81,6 @@ def pytest_sessionstart(session: pytest.Session) -> None:
             mod = importlib.import_module(module)
         except ImportError:
             continue
-        warm = getattr(mod, "warm_up", None)
+        warm = getattr(mod, "warm_up", None) or getattr(mod, "warmup", None)
         if callable(warm):
             warm()
