@@ -21,4 +21,9 @@ services:
   explorer: {host: ground}
   global_planner: {host: ground}
   local_planner: {host: ground}
-  onboard: {host: onboard}
+  onboard:
+    host: onboard
+    # Failsafe timeouts run on sim time, so at --speed K a scheduling hiccup of t wall seconds
+    # looks K times longer; these keep the demo robust at K <= 4 on a loaded 2-core machine.
+    # The hil and autonomous profiles keep the tight defaults (0.4 s hold, 2 s land).
+    params: {pose_hold_timeout_s: 1.0, pose_land_timeout_s: 4.0}

@@ -103,7 +103,7 @@ class Recorder:
 
     # ------------------------------------------------------------------ outputs
 
-    def fetch_map(self, bus: Bus, timeout_s: float = 15.0) -> MapSnapshot | None:
+    def fetch_map(self, bus: Bus, timeout_s: float = 60.0) -> MapSnapshot | None:
         """Ask the mapper for its snapshot; ``None`` when it does not answer."""
         try:
             snap = bus.get("map", MapSnapshot, timeout_s=timeout_s)

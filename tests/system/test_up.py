@@ -1,0 +1,141 @@
+"""`flexhil up` end to end: every service a real process, a real router, real MAVLink and NatNet.
+
+Short missions (a small exploration box) so the suite stays within CI's budget; the outcome is
+read back from the run directory's ``summary.json``, ``trajectory.tum`` and ``map.bt``.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests_support import free_port  # type: ignore[import-not-found]
+
+REPO = Path(__file__).resolve().parents[2]
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+
+
+def _up(profile: str, run_dir: Path, sets: list[str], *extra: str, timeout_s: float = 600
+        ) -> subprocess.CompletedProcess[str]:
+    router = f"tcp/127.0.0.1:{free_port('tcp')}"
+    argv = [sys.executable, "-m", "services.cli", "up", "--profile", profile, "--until",
+            "landed", "--router", router, "--run-dir", str(run_dir), "--log-level", "INFO",
+            *extra]
+    for s in sets:
+        argv += ["--set", s]
+    return subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=timeout_s)
+
+
+def _logs(run_dir: Path) -> str:
+    out = []
+    for f in sorted((run_dir / "logs").glob("*.log")):
+        lines = f.read_text(errors="replace").splitlines()
+        out.append(f"== {f.name}\n" + "\n".join(lines[-15:]))
+    return "\n".join(out)[-12000:]
+
+
+def _mavlink_sets(service: str) -> list[str]:
+    """Free UDP ports for the autopilot's onboard link and the onboard's end of it."""
+    bind, remote = free_port("udp"), free_port("udp")
+    links = (f"[{{bind_host: 127.0.0.1, bind_port: {bind}, remote_host: 127.0.0.1, "
+             f"remote_port: {remote}, name: onboard}}]")
+    return [f"services.{service}.params.vehicle.mavlink.links={links}",
+            f"services.onboard.params.connection=udpin:127.0.0.1:{remote}"]
+
+
+def _tum(run_dir: Path) -> np.ndarray:
+    rows = [list(map(float, line.split())) for line in
+            (run_dir / "trajectory.tum").read_text().splitlines() if line.strip()]
+    arr = np.asarray(rows)
+    assert arr.ndim == 2 and arr.shape[1] == 8, arr.shape
+    assert np.all(np.diff(arr[:, 0]) > 0), "TUM stamps must increase"
+    q = arr[:, 4:8]
+    assert np.allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-3)
+    return arr
+
+
+def _octomap_cells(path: Path) -> tuple[int, np.ndarray]:
+    import octomap
+
+    tree = octomap.OcTree(0.1)
+    assert tree.readBinary(str(path).encode()), f"octomap cannot read {path}"
+    occ = []
+    for it in tree.begin_leafs():
+        if tree.isNodeOccupied(it):
+            occ.append(it.getCoordinate())
+    return tree.size(), np.asarray(occ).reshape(-1, 3)
+
+
+def test_sim_short_mission(tmp_path: Path) -> None:
+    run = tmp_path / "sim"
+    sets = [*_mavlink_sets("world"),
+            "services.explorer.params.world_size_m=[8.0, 8.0]"]
+    res = _up("sim", run, sets, "--speed", "2", "--max-wall-s", "420")
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:] + _logs(run)
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["outcome"] == "complete", (summary, _logs(run))
+    assert summary["collisions"] == 0
+    assert summary["coverage"] >= 0.9, summary
+    assert summary["flight_time_s"] > 5 and summary["path_length_m"] > 2
+    traj = _tum(run)
+    assert traj[:, 3].max() > 1.0  # it flew
+    assert summary["states"][-1] in ("LANDED", "DISARMED")
+    size, occ = _octomap_cells(run / "map.bt")
+    assert size > 1000 and len(occ) > 100  # trunks and ground in the map OctoMap reads
+
+
+def test_hil_short_mission_through_the_lab_stand_in(tmp_path: Path) -> None:
+    run = tmp_path / "hil"
+    cmd_port = free_port("udp")
+    sets = [*_mavlink_sets("labsim"),
+            "services.labsim.params.multicast=false",
+            f"services.labsim.params.command_port={cmd_port}",
+            "services.labsim.params.data_port=0",
+            "services.mocap.params.connection=unicast",
+            f"services.mocap.params.command_port={cmd_port}",
+            # A corner of the lab with pillar-1 and pillar-2 between the start and the rest.
+            "services.explorer.params.world_size_m=[3.5, 4.0]",
+            "services.explorer.params.world_center_m=[-2.0, 0.0]"]
+    res = _up("hil", run, sets, "--max-wall-s", "420")
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:] + _logs(run)
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["outcome"] == "complete", (summary, _logs(run))
+    assert summary["collisions"] == 0
+    traj = _tum(run)
+    assert traj[:, 3].max() > 0.8
+    # The map holds the pillars, though the lab is empty: scans were simulated at mocap poses.
+    _, occ = _octomap_cells(run / "map.bt")
+    for px, py in ((-1.0, 1.2), (-1.0, -1.2)):
+        near = occ[(np.hypot(occ[:, 0] - px, occ[:, 1] - py) < 0.35) & (occ[:, 2] > 0.5)]
+        assert len(near) > 5, f"pillar at ({px}, {py}) not in the map"
+        # ... and the vehicle kept clear of them (body radius 0.35 m + pillar 0.15 m).
+        assert np.hypot(traj[:, 1] - px, traj[:, 2] - py).min() > 0.5
+
+
+def test_hil_mocap_stops_mid_flight_holds_then_lands(tmp_path: Path) -> None:
+    run = tmp_path / "hil-outage"
+    cmd_port = free_port("udp")
+    sets = [*_mavlink_sets("labsim"),
+            "services.labsim.params.multicast=false",
+            f"services.labsim.params.command_port={cmd_port}",
+            "services.labsim.params.data_port=0",
+            "services.mocap.params.connection=unicast",
+            f"services.mocap.params.command_port={cmd_port}",
+            # Motive stops streaming 25 s after it starts: mid-flight.
+            "services.labsim.params.outages_s=[[25.0, 100000.0]]"]
+    res = _up("hil", run, sets, "--max-wall-s", "240")
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:] + _logs(run)
+    summary = json.loads((run / "summary.json").read_text())
+    states = summary["states"]
+    assert "FLIGHT" in states or "HOVER" in states
+    assert "FAILSAFE_HOLD" in states, states
+    assert states.index("FAILSAFE_HOLD") < len(states) - 1
+    assert any(s in ("FAILSAFE_LAND", "LANDING") for s in states[states.index("FAILSAFE_HOLD"):])
+    assert states[-1] in ("LANDED", "DISARMED"), states
+    assert summary["outcome"].startswith("landed early")
