@@ -1,0 +1,135 @@
+"""A navigation service's local copy of the mapper's map, fed from ``map/update`` cells.
+
+Each navigation service keeps its own :class:`MapReplica`: an ``OccupancyMap`` (for voxel
+states: free / unknown / occupied) updated with ``set_states``, plus the set of occupied voxels
+inside the altitude band of interest, from which the :class:`OccupiedIndex` for collision
+queries is rebuilt lazily when something changed.  Pure: arrays in, arrays out.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+import numpy as np
+import numpy.typing as npt
+
+from common.errors import MapError
+from services.global_planner.core.collision import OccupiedIndex
+
+log = logging.getLogger(__name__)
+
+_OFF = 1 << 20  # key offset: +-104 km at 0.1 m
+
+
+class MapReplica:
+    """Replica of the occupancy map.
+
+    Parameters
+    ----------
+    resolution_m : float
+        Voxel size (m); updates with another resolution are rejected.
+    z_band_m : (2,) tuple, optional
+        Only occupied voxels with ``z_lo <= z <= z_hi`` enter the collision index (the planners
+        never look at the ground or the crowns far above the band).  None = all.
+    """
+
+    def __init__(
+        self, resolution_m: float = 0.1, z_band_m: tuple[float, float] | None = None
+    ) -> None:
+        self.z_band_m = z_band_m
+        self.version = 0
+        self.last_seq: int | None = None
+        self.lock = threading.RLock()
+        self._reset(float(resolution_m))
+
+    def _reset(self, resolution_m: float) -> None:
+        from services.mapper.core import OccupancyMap
+
+        self.resolution_m = resolution_m
+        self.map = OccupancyMap(resolution=resolution_m)
+        self._occ: dict[int, tuple[float, float, float]] = {}
+        self._index = OccupiedIndex(np.zeros((0, 3)), resolution_m)
+        self._dirty = False
+
+    def _keys(self, centers: np.ndarray) -> np.ndarray:
+        k = np.floor(centers / self.resolution_m).astype(np.int64) + _OFF
+        return (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]
+
+    def apply(
+        self, centers: npt.ArrayLike, states: npt.ArrayLike, resolution_m: float | None = None,
+        full: bool = False, seq: int | None = None,
+    ) -> int:
+        """Apply changed cells (a ``MapUpdate``); returns how many were applied.
+
+        ``full`` replaces the whole replica.  Raises :class:`MapError` on a resolution mismatch
+        or malformed arrays (the replica is then unchanged).
+        """
+        c = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
+        s = np.asarray(states, dtype=np.int8).reshape(-1)
+        if resolution_m is not None and abs(resolution_m - self.resolution_m) > 1e-9:
+            if self.version == 0 and resolution_m > 0:
+                # Nothing received yet: adopt the mapper's resolution.
+                self._reset(float(resolution_m))
+            else:
+                raise MapError(
+                    f"map update at {resolution_m} m resolution, replica is {self.resolution_m} m"
+                )
+        if len(c) != len(s):
+            raise MapError(f"{len(c)} centers but {len(s)} states")
+        if len(c) and not np.isfinite(c).all():
+            raise MapError("map update centers contain NaN or inf")
+        with self.lock:
+            if full:
+                self.map.clear()
+                self._occ.clear()
+            if len(c):
+                self.map.set_states(c, s)
+                keys = self._keys(c)
+                if self.z_band_m is not None:
+                    inb = (c[:, 2] >= self.z_band_m[0]) & (c[:, 2] <= self.z_band_m[1])
+                else:
+                    inb = np.ones(len(c), dtype=bool)
+                occ = self._occ
+                for k, row, st, ok in zip(keys.tolist(), c.tolist(), s.tolist(), inb.tolist()):
+                    if st == 1 and ok:
+                        occ[k] = (row[0], row[1], row[2])
+                    else:
+                        occ.pop(k, None)
+            if seq is not None:
+                if self.last_seq is not None and not full and seq != self.last_seq + 1:
+                    log.warning("map update seq jumped %s -> %s: cells may be missing",
+                                self.last_seq, seq)
+                self.last_seq = seq
+            self._dirty = True
+            self.version += 1
+        return len(c)
+
+    def load_snapshot(
+        self, occupied: npt.ArrayLike, free: npt.ArrayLike | None,
+        resolution_m: float | None = None,
+    ) -> None:
+        """Replace the replica with a ``MapSnapshot``'s occupied and free voxel centres."""
+        occ = np.asarray(occupied, dtype=np.float64).reshape(-1, 3)
+        fr = np.zeros((0, 3)) if free is None else np.asarray(free, dtype=np.float64).reshape(-1, 3)
+        cells = np.vstack([occ, fr])
+        states = np.concatenate([np.ones(len(occ), np.int8), -np.ones(len(fr), np.int8)])
+        self.apply(cells, states, resolution_m=resolution_m, full=True)
+
+    def state(self, points: npt.ArrayLike) -> npt.NDArray[np.int8]:
+        """Voxel states ``(N,)`` int8 at points ``(N, 3)``: -1 free, 0 unknown, 1 occupied."""
+        with self.lock:
+            return np.asarray(self.map.state(np.asarray(points, dtype=np.float64).reshape(-1, 3)))
+
+    def index(self) -> OccupiedIndex:
+        """The collision index of the current occupied voxels (rebuilt when changed)."""
+        with self.lock:
+            if self._dirty:
+                pts = np.array(list(self._occ.values()), dtype=np.float64).reshape(-1, 3)
+                self._index = OccupiedIndex(pts, self.resolution_m)
+                self._dirty = False
+            return self._index
+
+    def occupied_count(self) -> int:
+        """Occupied voxels in the band."""
+        return len(self._occ)

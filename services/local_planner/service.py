@@ -1,0 +1,104 @@
+"""The ``local_planner`` service: reactive deformation of the global path, ``path/local`` out.
+
+Consumes ``path/global``, ``map/update`` (a :class:`MapReplica`, synced at start-up from
+``map``) and the pose.  Publishes ``path/local`` at ``rate_hz`` (>= 2 Hz) *even when nothing
+changed*: the onboard treats it as the ground station's heartbeat and fails safe without it.
+Before the first global path (or without a pose) the published path is empty, which the
+onboard reads as "hold position".  The reactive force is recomputed at most
+``max_update_rate_hz`` and only when the map or the pose moved on.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+import numpy as np
+
+from common.clock import RateLoop
+from common.errors import MapError
+from common.messages import MapUpdate, Path, Pose
+from common.runtime import ServiceContext
+from services.global_planner.core.replica import MapReplica
+from services.global_planner.shell import sync_replica
+from services.local_planner.core.reactive import LocalPlanner
+from services.local_planner.params import Params
+
+log = logging.getLogger(__name__)
+
+
+class LocalNode:
+    """State shared between the bus callbacks and the publishing loop."""
+
+    def __init__(self, params: Params, resolution_m: float = 0.1) -> None:
+        self.p = params
+        self.replica = MapReplica(resolution_m, None)
+        self.planner = LocalPlanner(params)
+        self.pose: Pose | None = None
+        self.path_key: tuple[int, int] | None = None
+        self.waypoints = np.zeros((0, 3))
+        self.goal_id = 0
+        self.seq = 0
+        self.errors = 0
+        self.last_compute = -1e18
+        self.lock = threading.Lock()
+
+    def on_path(self, msg: Path) -> None:
+        key = (msg.goal_id, msg.seq)
+        with self.lock:
+            if key == self.path_key:
+                return  # a repeat of the path we follow: keep the progress along it
+            self.path_key = key
+            self.planner.set_path(msg.waypoints, msg.goal_id)
+            self.goal_id = msg.goal_id
+            self.last_compute = -1e18
+
+    def on_map(self, msg: MapUpdate) -> None:
+        try:
+            self.replica.apply(msg.centers, msg.states, msg.resolution_m, msg.full, msg.seq)
+        except MapError as exc:
+            self.errors += 1
+            log.warning("map update %s rejected: %s", msg.seq, exc)
+
+    def on_pose(self, msg: Pose) -> None:
+        if msg.tracking_valid:
+            self.pose = msg
+
+    def step(self, now_s: float) -> Path:
+        """The local path to publish now (recomputed at most ``max_update_rate_hz``)."""
+        pose = self.pose
+        with self.lock:
+            if pose is not None and now_s - self.last_compute >= 1.0 / self.p.max_update_rate_hz:
+                self.last_compute = now_s
+                res = self.planner.update(np.asarray(pose.position), self.replica.index())
+                self.waypoints = res.waypoints
+                if res.deformed:
+                    log.debug("deformed: %d cells, shift %.2f m", res.cells, res.max_shift_m)
+            self.seq += 1
+            return Path(stamp=now_s, waypoints=self.waypoints, source="local",
+                        goal_id=max(self.goal_id, 0), seq=self.seq)
+
+
+def run(ctx: ServiceContext) -> None:
+    """Service body: returns when ``ctx.stop`` is set."""
+    params: Params = ctx.params  # type: ignore[assignment]
+    node = LocalNode(params)
+    bus = ctx.bus
+    bus.subscribe("path/global", node.on_path, Path)
+    bus.subscribe("map/update", node.on_map, MapUpdate)
+    bus.subscribe(ctx.profile.pose_topic, node.on_pose, Pose)
+    pub = bus.publisher("path/local")
+    # The map sync may take its whole timeout: run it aside so the heartbeat starts now.
+    threading.Thread(target=sync_replica, args=(ctx, node.replica), name="map-sync",
+                     daemon=True).start()
+    loop = RateLoop(ctx.clock, params.rate_hz)
+    while loop.wait(ctx.stop):
+        now = ctx.clock.now()
+        try:
+            msg = node.step(now)
+        except Exception:  # a bug in the deformation must not stop the heartbeat
+            node.errors += 1
+            log.exception("local planning failed: publishing the last path")
+            msg = Path(stamp=now, waypoints=node.waypoints, source="local",
+                       goal_id=max(node.goal_id, 0), seq=node.seq)
+        pub.put(msg)
