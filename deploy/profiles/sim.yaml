@@ -16,7 +16,11 @@ mission:
   takeoff_altitude_m: 1.5
   max_duration_s: 900
 services:
-  world: {host: ground}
+  world:
+    host: ground
+    # PX4's offboard-loss timeout counts sim time: at --speed K a 1 s timeout is 1/K s of wall
+    # time, shorter than a scheduling hiccup of the onboard process on a loaded machine.
+    params: {vehicle: {autopilot: {offboard_loss_timeout_s: 3.0}}}
   mapper: {host: ground}
   explorer: {host: ground}
   global_planner: {host: ground}

@@ -460,6 +460,24 @@ def test_autopilot_lost_stops_streaming_then_lands_when_back() -> None:
     assert rig.state.phase is Phase.FAILSAFE_LAND and c.land
 
 
+def test_autopilot_disarming_in_flight_ends_the_flight() -> None:
+    rig = Rig()
+    _flying(rig)
+    rig.ap = replace(rig.ap, armed=False, offboard=False, mode="AUTO.LOITER", landed=True)
+    rig.run_until(Phase.LANDED, 2.0)
+    assert "autopilot disarmed" in rig.state.reason
+
+
+def test_autopilot_leaving_offboard_in_flight_lands() -> None:
+    rig = Rig()
+    _flying(rig)
+    rig.ap = replace(rig.ap, offboard=False, mode="AUTO.LOITER")
+    rig.tick()
+    assert rig.state.phase is Phase.FLIGHT  # one telemetry hiccup is not a mode change
+    rig.run_until(Phase.FAILSAFE_LAND, 2.0)
+    assert "left offboard" in rig.state.reason
+
+
 def test_autopilot_lost_while_arming() -> None:
     rig = Rig()
     rig.apply = lambda cmds: None  # type: ignore[method-assign]

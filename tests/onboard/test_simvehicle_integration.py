@@ -109,7 +109,10 @@ def mission(request, zenoh_endpoint, udp_port) -> Iterator[Any]:
     states: list[OnboardState] = []
     ground.subscribe("onboard/state", states.append, OnboardState)
     simw = SimWorld(ground, udp_port, require_external_pose=hil)
-    sets = [f"services.onboard.params.connection=udpin:127.0.0.1:{udp_port}"]
+    sets = [f"services.onboard.params.connection=udpin:127.0.0.1:{udp_port}",
+            # The vehicle defaults (the sim profile relaxes them for faster-than-real-time).
+            "services.onboard.params.pose_hold_timeout_s=0.4",
+            "services.onboard.params.pose_land_timeout_s=2.0"]
     if hil:
         sets.append("services.onboard.params.forward_pose=true")
     stop = threading.Event()

@@ -60,6 +60,9 @@ AIRBORNE = frozenset({Phase.TAKEOFF, Phase.HOVER, Phase.FLIGHT, Phase.LANDING,
                       Phase.FAILSAFE_HOLD, Phase.FAILSAFE_LAND})
 ON_GROUND = frozenset({Phase.DISARMED, Phase.LANDED})
 LANDING_PHASES = frozenset({Phase.LANDING, Phase.FAILSAFE_LAND})
+#: How long the autopilot may disagree with our phase (mode switch or disarm in flight) before
+#: we follow it: long enough to ride out one lost telemetry message.
+AUTOPILOT_GRACE_S = 0.5
 
 #: Hold causes that clear by themselves when the condition is gone.
 _SELF_CLEARING = frozenset({"pose", "ground"})
@@ -224,6 +227,8 @@ class MachineState:
     reason: str = "start"
     since_s: float = 0.0
     hold_cause: str | None = None
+    #: Since when (s) the autopilot has reported disarmed or a non-offboard mode in flight.
+    autopilot_mismatch_s: float | None = None
     mission_started: bool = False
     takeoff_altitude_m: float | None = None
     hold_target_m: npt.NDArray[np.float64] | None = None
@@ -529,6 +534,23 @@ class _Tick:
             self.go(Phase.FAILSAFE_LAND, "autopilot heartbeat back after loss: land")
             return
         if st.phase in LANDING_PHASES:
+            return
+        mismatch = not ap.armed or (not ap.offboard and st.phase is not Phase.TAKEOFF)
+        if not mismatch:
+            if st.autopilot_mismatch_s is not None:
+                self.state = st = replace(st, autopilot_mismatch_s=None)
+        elif st.autopilot_mismatch_s is None:
+            self.state = st = replace(st, autopilot_mismatch_s=self.now)
+        elif self.now - st.autopilot_mismatch_s > AUTOPILOT_GRACE_S:
+            # The autopilot's own failsafe (or the pilot) has taken over: streaming on would
+            # fight it, and the mission must see the outcome.
+            if not ap.armed:
+                self.go(Phase.LANDED, f"autopilot disarmed in {st.phase.value} "
+                        f"(mode {ap.mode or '?'}): its failsafe or the pilot took over",
+                        autopilot_mismatch_s=None)
+            else:
+                self.go(Phase.FAILSAFE_LAND, f"autopilot left offboard (mode {ap.mode or '?'}) "
+                        f"in {st.phase.value}: land", autopilot_mismatch_s=None)
             return
         pose_age = _pose_age(self.inp, self.now)
         ground_age = (self.now - st.since_s if self.inp.last_ground_s is None
