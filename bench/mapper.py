@@ -81,7 +81,8 @@ def _push_no_returns(scans: list, sensor_range: float) -> list:
     return out
 
 
-def _time_ours(scans: list, repeats: int = 1) -> tuple[OccupancyMap, list[float], list[float]]:
+def _time_ours(scans: list, repeats: int = 1, bbx: tuple | None = None
+               ) -> tuple[OccupancyMap, list[float], list[float]]:
     """Insert the scan sequence into a fresh map ``repeats`` times; per-scan minimum times
     (the usual estimate of the intrinsic cost on a machine others load)."""
     wall = [float("inf")] * len(scans)
@@ -90,7 +91,8 @@ def _time_ours(scans: list, repeats: int = 1) -> tuple[OccupancyMap, list[float]
     for _ in range(max(1, repeats)):
         m = None
         gc.collect()
-        m = OccupancyMap(RES)
+        m = OccupancyMap(RES) if bbx is None else OccupancyMap(RES, bbx_min=bbx[0],
+                                                                bbx_max=bbx[1])
         for i, (pts, o) in enumerate(scans):
             t0, c0 = time.perf_counter(), time.process_time()
             m.insert_scan(pts, o, MAX_RANGE)
@@ -100,7 +102,7 @@ def _time_ours(scans: list, repeats: int = 1) -> tuple[OccupancyMap, list[float]
     return m, wall, cpu
 
 
-def _time_octomap(octomap: Any, scans: list, repeats: int = 1
+def _time_octomap(octomap: Any, scans: list, repeats: int = 1, bbx: tuple | None = None
                   ) -> tuple[Any, list[float], list[float]]:
     """As :func:`_time_ours` for ``octomap.OcTree.insertPointCloud``."""
     wall = [float("inf")] * len(scans)
@@ -110,6 +112,10 @@ def _time_octomap(octomap: Any, scans: list, repeats: int = 1
         t = None
         gc.collect()
         t = octomap.OcTree(RES)
+        if bbx is not None:
+            t.setBBXMin(np.asarray(bbx[0], dtype=np.float64))
+            t.setBBXMax(np.asarray(bbx[1], dtype=np.float64))
+            t.useBBXLimit(True)
         for i, (pts, o) in enumerate(scans):
             t0, c0 = time.perf_counter(), time.process_time()
             t.insertPointCloud(pts, o, maxrange=MAX_RANGE)
@@ -210,6 +216,18 @@ def main(argv: list[str] | None = None) -> int:
     del ours_v, tree_v  # free the VLP maps before the Hokuyo runs
     gc.collect()
 
+    # the same VLP scans with an insertion box (scene-sized, z from 0.5 m below to 5 m above
+    # the ground under the first pose), as the mapper runs in the full system
+    o0 = vlp[0][1]
+    bbx = (np.array([o0[0] - 20.0, o0[1] - 20.0, o0[2] - ALTITUDE_M - 0.5]),
+           np.array([o0[0] + 20.0, o0[1] + 20.0, o0[2] - ALTITUDE_M + 5.0]))
+    ours_b, wall_b, _ = _time_ours(vlp, rep, bbx)
+    tree_b, owall_b, _ = _time_octomap(octomap, vlp, 1, bbx)
+    n_b, both_b, same_b, exact_b = _agreement(ours_b, tree_b)
+    known_b = ours_b.known_count()
+    del ours_b, tree_b
+    gc.collect()
+
     n_oh = max(1, min(args.octomap_hokuyo_scans, len(hok)))
     # the same Hokuyo scans into fresh maps on both sides (the headline figure) ...
     ours_h, wall_h, cpu_h = _time_ours(hok[:n_oh], rep)
@@ -254,6 +272,13 @@ def main(argv: list[str] | None = None) -> int:
         "log_odds_bit_identical_fraction": round(
             (exact_v * both_v + exact_h * both_h) / max(1, both_v + both_h), 6),
         "known_cells_vlp16_map": known_v,
+        "ours_ms_vlp16_bbx": round(mean(wall_b), 2),
+        "octomap_ms_vlp16_bbx": round(mean(owall_b), 2),
+        "known_cells_vlp16_map_bbx": known_b,
+        "octomap_cells_vlp16_map_bbx": n_b,
+        "agreement_bbx": round(same_b / max(1, both_b), 6),
+        "log_odds_bit_identical_fraction_bbx": round(exact_b, 6),
+        "bbx_m": [[round(float(v), 2) for v in c] for c in bbx],
         **{f"bt_{k}": v for k, v in rt.items()},
         "repeats": rep,
         "timing": "wall clock per scan, minimum over repeats, mean over scans",

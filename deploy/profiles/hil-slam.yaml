@@ -30,7 +30,10 @@ services:
     host: ground
     params: {scene: lab-pillars}
   slam: {host: ground}
-  mapper: {host: ground}
+  mapper:
+    host: ground
+    # The lab's volume (8 x 6 x 3 m room): what the twin's LIDAR can see of the virtual scene.
+    params: {bbx_min_m: [-4.2, -3.2, -0.3], bbx_max_m: [4.2, 3.2, 3.2]}
   explorer:
     host: ground
     # Explore the lab footprint only (8 x 6 m room, 0.5 m margin to the walls).

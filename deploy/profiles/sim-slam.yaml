@@ -14,7 +14,9 @@ hosts:
 services:
   world: {host: ground}
   slam: {host: ground}
-  mapper: {host: ground}
+  mapper:
+    host: ground
+    params: {bbx_min_m: [-10.5, -10.5, -0.5], bbx_max_m: [10.5, 10.5, 5.0]}
   explorer: {host: ground}
   global_planner: {host: ground}
   local_planner: {host: ground}

@@ -21,7 +21,11 @@ services:
     # PX4's offboard-loss timeout counts sim time: at --speed K a 1 s timeout is 1/K s of wall
     # time, shorter than a scheduling hiccup of the onboard process on a loaded machine.
     params: {vehicle: {autopilot: {offboard_loss_timeout_s: 3.0}}}
-  mapper: {host: ground}
+  mapper:
+    host: ground
+    # Map the forest's volume only (OctoMap's BBX limit): the VLP-16 would otherwise clear up
+    # to 30 m of sky with every scan, millions of cells nobody flies in.
+    params: {bbx_min_m: [-10.5, -10.5, -0.5], bbx_max_m: [10.5, 10.5, 5.0]}
   explorer: {host: ground}
   global_planner: {host: ground}
   local_planner: {host: ground}

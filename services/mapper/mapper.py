@@ -45,7 +45,7 @@ def quat_to_matrix(q: tuple[float, float, float, float] | np.ndarray) -> np.ndar
 def make_map(p: Params) -> OccupancyMap:
     """An empty map with the model of ``p``."""
     return OccupancyMap(p.resolution_m, p.prob_hit, p.prob_miss, p.clamp_min, p.clamp_max,
-                        p.occupancy_threshold)
+                        p.occupancy_threshold, bbx_min=p.bbx_min_m, bbx_max=p.bbx_max_m)
 
 
 def scan_to_world(scan: Scan) -> tuple[np.ndarray, np.ndarray]:
@@ -205,22 +205,31 @@ class Mapper:
 
     # ------------------------------------------------------------------ outputs
 
-    def update(self, stamp: float) -> MapUpdate | None:
-        """Cells changed since the previous update (``None`` when nothing changed).
+    def updates(self, stamp: float) -> list[MapUpdate]:
+        """Cells changed since the previous call, as ``map/update`` messages (``[]`` when
+        nothing changed).
 
-        The first update after start is a full dump (``full=True``): replicas replace their map.
+        The first update after start is a full dump (``full=True``): replicas replace their
+        map.  More than ``max_update_cells`` cells are split over several messages with
+        consecutive ``seq`` numbers; only the first part of a full dump carries ``full``, so a
+        replica applying the parts in order clears once and then adds.
         """
         with self.lock:
             full = self.seq == 0
             token, centers, states = self.map.changes_since(self.token)
-            if not full and len(states) == 0:
-                self.token = token
-                return None
             self.token = token
-            self.seq += 1
-            return MapUpdate(stamp=stamp, resolution_m=self.map.resolution, centers=centers,
-                             states=states, seq=self.seq, full=full,
-                             scans_inserted=self.scans_inserted)
+            if not full and len(states) == 0:
+                return []
+            step = self.params.max_update_cells
+            out = []
+            for k, start in enumerate(range(0, max(len(states), 1), step)):
+                self.seq += 1
+                out.append(MapUpdate(stamp=stamp, resolution_m=self.map.resolution,
+                                     centers=centers[start:start + step],
+                                     states=states[start:start + step], seq=self.seq,
+                                     full=full and k == 0,
+                                     scans_inserted=self.scans_inserted))
+            return out
 
     def snapshot_message(self, stamp: float, include_free: bool | None = None) -> MapSnapshot:
         """The whole map: ``.bt`` bytes plus occupied (and free) centres, float32.

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
@@ -33,12 +35,33 @@ class Params(BaseModel):
     write_bt: bool = Field(True, description="also write map.bt (OctoMap) with each snapshot")
     snapshot_include_free: bool = Field(
         True, description="MapSnapshot replies carry free cell centres too (large)")
-    queue_scans: int = Field(64, ge=1, le=10_000,
-                             description="scans waiting for insertion before new ones drop")
+    queue_scans: int = Field(
+        4, ge=1, le=10_000,
+        description="scans waiting for insertion; when full the OLDEST waiting scan is dropped "
+                    "(a deep backlog would make the map lag the vehicle)")
+    drop_log_interval_s: float = Field(
+        5.0, gt=0.0, description="at most one warning about dropped scans per this many s")
+    max_update_cells: int = Field(
+        200_000, ge=1_000,
+        description="a map/update carrying more cells is split into several messages with "
+                    "consecutive seq numbers (only the first of a full dump has full=true)")
+    bbx_min_m: tuple[float, float, float] | None = Field(
+        None, description="insertion bounding box min corner (x, y, z) m, world ENU; with "
+                          "bbx_max_m only cells inside are updated (OctoMap's useBBXLimit)")
+    bbx_max_m: tuple[float, float, float] | None = Field(
+        None, description="insertion bounding box max corner (x, y, z) m, world ENU")
     max_scan_points: int = Field(2_000_000, ge=1, description="larger scans are rejected")
 
     @model_validator(mode="after")
     def _order(self) -> Params:
         if not self.clamp_min < self.occupancy_threshold <= self.clamp_max:
             raise ValueError("need clamp_min < occupancy_threshold <= clamp_max")
+        if (self.bbx_min_m is None) != (self.bbx_max_m is None):
+            raise ValueError("set both bbx_min_m and bbx_max_m, or neither")
+        if self.bbx_min_m is not None and self.bbx_max_m is not None:
+            lo, hi = self.bbx_min_m, self.bbx_max_m
+            if not all(math.isfinite(v) for v in (*lo, *hi)):
+                raise ValueError("bbx corners must be finite")
+            if not all(a <= b for a, b in zip(lo, hi)):
+                raise ValueError(f"bbx_min_m {lo} must be <= bbx_max_m {hi} on every axis")
         return self

@@ -6,19 +6,23 @@ Subscribes ``scan``; publishes ``map/update`` (cells whose class changed, at mos
 every ``snapshot_period_s`` and on shutdown, journalling every scan in between.
 
 Scans are inserted on the service thread, not in Zenoh's callback: the callback only queues
-(bounded; overflow is counted and logged), so a slow insertion never stalls the session.
+into a short :class:`~services.mapper.inbox.DropOldestQueue` (``queue_scans``; when insertion
+falls behind the OLDEST waiting scan is dropped, counted and reported at a limited rate), so a
+slow insertion never stalls the session and the map never lags the vehicle by a backlog.
+Dropped scans are never journalled; only inserted ones are.  Updates larger than
+``max_update_cells`` go out as several messages with consecutive ``seq``.
 """
 
 from __future__ import annotations
 
 import logging
-import queue
 import time
 from pathlib import Path
 
 from common.messages import MapSnapshot, Scan
 from common.runtime import ServiceContext
 from services.mapper.core import warmup
+from services.mapper.inbox import DropOldestQueue
 from services.mapper.mapper import Mapper
 from services.mapper.params import Params
 
@@ -42,17 +46,11 @@ def run(ctx: ServiceContext) -> None:
     log.info("kernels ready in %.1f s", time.monotonic() - t0)
     mapper = Mapper(params, data_dir_for(params, ctx.vehicle) if params.persist else None)
     mapper.start()
-    inbox: queue.Queue[Scan] = queue.Queue(maxsize=params.queue_scans)
-    dropped = 0
+    inbox: DropOldestQueue[Scan] = DropOldestQueue(params.queue_scans,
+                                                   params.drop_log_interval_s)
 
     def on_scan(scan: Scan) -> None:
-        nonlocal dropped
-        try:
-            inbox.put_nowait(scan)
-        except queue.Full:
-            dropped += 1
-            log.warning("scan %d dropped: %d scans already waiting (%d dropped so far)",
-                        scan.seq, params.queue_scans, dropped)
+        inbox.put(scan)
 
     def on_get(parameters: str) -> MapSnapshot:
         include_free = None
@@ -72,18 +70,14 @@ def run(ctx: ServiceContext) -> None:
         while not ctx.stop.is_set():
             now = time.monotonic()
             wait = max(0.0, min(POLL_S, next_update - now))
-            try:
-                scan = inbox.get(timeout=wait) if wait > 0 else inbox.get_nowait()
-            except queue.Empty:
-                scan = None
+            scan = inbox.get(wait)
             if scan is not None:
                 mapper.handle_scan(scan)
             now = time.monotonic()
             if now >= next_update:
                 # wall-time cadence: the limit protects bandwidth, which is wall-time bound
                 next_update = max(next_update + update_period, now)
-                msg = mapper.update(ctx.clock.now())
-                if msg is not None:
+                for msg in mapper.updates(ctx.clock.now()):
                     update_pub.put(msg)
             if now >= next_snapshot:
                 next_snapshot = now + params.snapshot_period_s
@@ -91,14 +85,11 @@ def run(ctx: ServiceContext) -> None:
                     mapper.snapshot()
             if now >= next_status:
                 next_status = now + 10.0
-                log.info("mapper: %s, queue %d, dropped %d", mapper.stats(), inbox.qsize(),
-                         dropped)
+                log.info("mapper: %s, queue %d, dropped %d", mapper.stats(), len(inbox),
+                         inbox.dropped)
     finally:
         # Scans already queued were acknowledged by nobody; insert them so none is lost.
-        while True:
-            try:
-                mapper.handle_scan(inbox.get_nowait())
-            except queue.Empty:
-                break
+        for scan in inbox.drain():
+            mapper.handle_scan(scan)
         mapper.close()
         log.info("mapper stopped: %s", mapper.stats())

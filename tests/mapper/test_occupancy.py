@@ -138,11 +138,13 @@ def test_bit_identical_to_octomap_insert_point_cloud(max_range: float) -> None:
 
 
 @pytest.mark.slow
-def test_threaded_insertion_is_identical_to_octomap() -> None:
-    # enough rays (> 2 x 8192) that tracing and applying split over threads
+def test_threaded_insertion_and_storage_growth_are_identical_to_octomap() -> None:
+    # enough rays (> 2 x 8192) that tracing and applying split over threads, and enough bricks
+    # that the pool and hash table grow during a scan (also from a tiny initial pool)
     pts, o = small_forest_scan(n_az=1200, seed=11)
     tree = octomap.OcTree(0.1)
     maps = [OccupancyMap(0.1, threads=t) for t in (1, 2, 3)]
+    maps[2]._alloc(64, 6)
     for k in range(2):
         shift = np.array([0.5 * k, 0.2 * k, 0.0])
         tree.insertPointCloud(pts + shift, o + shift, maxrange=30.0)
@@ -150,6 +152,7 @@ def test_threaded_insertion_is_identical_to_octomap() -> None:
             m.insert_scan(pts + shift, o + shift, 30.0)
     centres, values = octomap_cells(tree, 0.1)
     for m in maps:
+        assert m._hbits > 6 + 10  # grew
         assert m.known_count() == len(centres)
         assert np.array_equal(m.log_odds(centres), values)
         assert m.occupied_count() == int(np.count_nonzero(values >= 0))

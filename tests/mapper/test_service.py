@@ -115,14 +115,16 @@ def test_updates_carry_changes_and_rebuild_a_replica() -> None:
     scans = make_scans(3, n_az=90)
     m = Mapper(Params())
     replica = OccupancyMap(0.1)
-    first = m.update(0.0)
-    assert first is not None and first.full and len(first.states) == 0
-    assert m.update(0.0) is None  # nothing changed
+    (first,) = m.updates(0.0)
+    assert first.full and len(first.states) == 0
+    assert m.updates(0.0) == []  # nothing changed
     for s in scans:
         m.handle_scan(s)
-        u = m.update(1.0)
-        assert u is not None and not u.full and u.scans_inserted == m.scans_inserted
-        replica.set_states(u.centers, u.states)
+        msgs = m.updates(1.0)
+        assert msgs
+        for u in msgs:
+            assert not u.full and u.scans_inserted == m.scans_inserted
+            replica.set_states(u.centers, u.states)
     keys, _ = m.map.to_arrays()
     centres = (keys.astype(np.float64) - 32768 + 0.5) * 0.1
     assert np.array_equal(replica.state(centres), m.map.state(centres))
@@ -130,6 +132,83 @@ def test_updates_carry_changes_and_rebuild_a_replica() -> None:
     assert len(snap.occupied) == m.map.occupied_count()
     assert snap.free is not None and len(snap.free) + len(snap.occupied) == m.map.known_count()
     assert OccupancyMap.from_bt_bytes(snap.bt).known_count() == m.map.known_count()
+
+
+def test_large_updates_split_into_consecutive_seqs(caplog) -> None:
+    from services.global_planner.core.replica import MapReplica  # a real consumer
+
+    scans = make_scans(3, n_az=120)
+    m = Mapper(Params(max_update_cells=1000))
+    m.handle_scan(scans[0])  # the first (full) dump already holds many cells
+    replica = MapReplica(0.1)
+    seqs = []
+    for k in range(3):
+        if k:
+            m.handle_scan(scans[k])
+        msgs = m.updates(float(k))
+        assert len(msgs) > 2
+        assert all(len(u.states) <= 1000 for u in msgs)
+        assert [u.full for u in msgs] == [k == 0] + [False] * (len(msgs) - 1)
+        for u in msgs:
+            replica.apply(u.centers, u.states, u.resolution_m, u.full, u.seq)
+            seqs.append(u.seq)
+    assert seqs == list(range(1, len(seqs) + 1))
+    assert "jumped" not in caplog.text
+    keys, _ = m.map.to_arrays()
+    centres = (keys.astype(np.float64) - 32768 + 0.5) * 0.1
+    assert np.array_equal(replica.state(centres), m.map.state(centres))
+
+
+def test_bbx_params_bound_the_map() -> None:
+    scans = make_scans(2, n_az=120)
+    unbounded = reference_map(scans, Params())
+    boxed = reference_map(scans, Params(bbx_min_m=(-10.0, -10.0, -0.5),
+                                        bbx_max_m=(10.0, 10.0, 5.0)))
+    b = boxed.map.bounds()
+    assert b is not None and b[1][2] <= 5.1 + 1e-9 and b[0][2] >= -0.6 - 1e-9
+    assert 0 < boxed.map.known_count() < 0.75 * unbounded.map.known_count()
+    for bad in ({"bbx_min_m": (0.0, 0.0, 0.0)},
+                {"bbx_min_m": (1.0, 0.0, 0.0), "bbx_max_m": (0.0, 1.0, 1.0)},
+                {"bbx_min_m": (0.0, 0.0, 0.0), "bbx_max_m": (1.0, 1.0, float("inf"))}):
+        with pytest.raises(ValueError, match="bbx"):
+            Params(**bad)
+
+
+def test_inbox_drops_the_oldest_and_reports_at_a_limited_rate(caplog) -> None:
+    from services.mapper.inbox import DropOldestQueue
+
+    q: DropOldestQueue[int] = DropOldestQueue(4, log_interval_s=60.0)
+    evicted = [q.put(i) for i in range(10)]
+    assert evicted == [None] * 4 + [0, 1, 2, 3, 4, 5]
+    assert q.dropped == 6 and len(q) == 4
+    assert caplog.text.count("dropped the oldest") == 1  # rate-limited, not one per scan
+    assert [q.get(0.01) for _ in range(4)] == [6, 7, 8, 9]
+    t0 = time.monotonic()
+    assert q.get(0.05) is None and time.monotonic() - t0 >= 0.04
+    threading.Timer(0.05, q.put, args=(42,)).start()
+    assert q.get(5.0) == 42  # a waiting get wakes up on put
+    assert q.drain() == []
+
+
+def test_dropped_scans_are_never_journalled(tmp_path) -> None:
+    from services.mapper.inbox import DropOldestQueue
+
+    params = Params(snapshot_period_s=0, queue_scans=2)
+    scans = make_scans(5, n_az=90)
+    a = Mapper(params, tmp_path)
+    a.start()
+    inbox: DropOldestQueue[Scan] = DropOldestQueue(params.queue_scans)
+    for s in scans:  # insertion stalled while all five arrive
+        inbox.put(s)
+    for s in inbox.drain():
+        assert a.handle_scan(s)
+    assert inbox.dropped == 3 and a.scans_inserted == 2
+    b = Mapper(params, tmp_path)  # "crash" and restart: exactly the two newest scans
+    b.start()
+    assert b.scans_inserted == 2
+    same_cells(a.map, b.map)
+    same_cells(reference_map(scans[3:], params).map, b.map)
+    b.close()
 
 
 def test_journal_and_snapshot_recover_exactly(tmp_path) -> None:

@@ -207,7 +207,7 @@ def _local_grow(lh_keys, lh_vals, lkeys, lmarks, n):
 
 @njit(cache=True, nogil=True)
 def _trace_inner(origin, ends, hit, resolution, resfac, lkeys, lmarks, lh_keys, lh_vals, st,
-                 grid, g):
+                 grid, g, box, pbox, use_box):
     """The loop of :func:`trace_scan`; returns when done or when the local set is too small.
 
     ``st`` = [phase (0 endpoints, 1 rays, 2 done), next index, bricks used].  Kept separate from
@@ -230,6 +230,9 @@ def _trace_inner(origin, ends, hit, resolution, resfac, lkeys, lmarks, lh_keys, 
         kz = _key(ends[i, 2], resfac)
         if kx < 0 or ky < 0 or kz < 0 or kx >= KEY_LIMIT or ky >= KEY_LIMIT or kz >= KEY_LIMIT:
             continue
+        if use_box and not (pbox[0] <= ends[i, 0] <= pbox[3] and pbox[1] <= ends[i, 1] <= pbox[4]
+                            and pbox[2] <= ends[i, 2] <= pbox[5]):
+            continue  # OctoMap marks an endpoint only when the point is inside the box
         bkey = _pack(kx >> BSHIFT, ky >> BSHIFT, kz >> BSHIFT)
         if 2 * (nl + 1) > cap:
             st[0] = 0
@@ -267,6 +270,16 @@ def _trace_inner(origin, ends, hit, resolution, resfac, lkeys, lmarks, lh_keys, 
     if (kox < 0 or koy < 0 or koz < 0 or kox >= KEY_LIMIT or koy >= KEY_LIMIT
             or koz >= KEY_LIMIT):
         st[0] = 2  # OctoMap inserts no ray from an origin outside the key space
+        st[2] = nl
+        return
+    bx0 = box[0]
+    by0 = box[1]
+    bz0 = box[2]
+    bx1 = box[3]
+    by1 = box[4]
+    bz1 = box[5]
+    if use_box and not (bx0 <= kox <= bx1 and by0 <= koy <= by1 and bz0 <= koz <= bz1):
+        st[0] = 2  # every ray starts outside the box, where OctoMap stops clearing at once
         st[2] = nl
         return
     halfres = np.float64(np.float32(resolution * 0.5))
@@ -331,6 +344,8 @@ def _trace_inner(origin, ends, hit, resolution, resfac, lkeys, lmarks, lh_keys, 
         z = koz
         guard = 2 * (abs(kex - kox) + abs(key_ - koy) + abs(kez - koz)) + 8
         while True:
+            if use_box and not (bx0 <= x <= bx1 and by0 <= y <= by1 and bz0 <= z <= bz1):
+                break  # left the (convex) box: OctoMap stops clearing this ray here
             bkey = _pack(x >> BSHIFT, y >> BSHIFT, z >> BSHIFT)
             if bkey != cbk:
                 cbk = bkey
@@ -382,12 +397,17 @@ def _trace_inner(origin, ends, hit, resolution, resfac, lkeys, lmarks, lh_keys, 
 
 
 @njit(cache=True, nogil=True)
-def trace_scan(origin, ends, hit, resolution, resfac, finalize):
+def trace_scan(origin, ends, hit, resolution, resfac, finalize, box, pbox, use_box):
     """Cells one scan touches, as per-brick bit masks (OctoMap's computeUpdate).
 
     Endpoints of hits are flagged "occupied"; every cell a ray traverses (3D-DDA as OctoMap's
     computeRayKeys: origin cell included, end cell excluded) is flagged "free"; the free mask
     finally loses every occupied bit, so an endpoint is never cleared in the same scan.
+
+    With ``use_box`` (OctoMap 1.10's ``useBBXLimit``): an endpoint is marked only when the
+    point lies in ``pbox`` = (min xyz, max xyz) float32; a ray marks cells from the origin on
+    while they are inside the key box ``box`` = (min keys, max keys) and stops at the first one
+    outside, so a ray from an origin outside the box marks nothing.
 
     Returns ``(bkeys (B,) int64, masks (B, 2*WORDS) uint64)``: words ``0..WORDS-1`` occupied,
     ``WORDS..2*WORDS-1`` free.  Nothing global is touched, so the caller can apply the result
@@ -426,7 +446,7 @@ def trace_scan(origin, ends, hit, resolution, resfac, finalize):
     grid = np.full(vol, -1, dtype=np.int32)
     while True:
         _trace_inner(origin, ends, hit, resolution, resfac, lkeys, lmarks, lh_keys, lh_vals, st,
-                     grid, g)
+                     grid, g, box, pbox, use_box)
         if st[0] == 2:
             break
         lh_keys, lh_vals, lkeys, lmarks = _local_grow(lh_keys, lh_vals, lkeys, lmarks, st[2])

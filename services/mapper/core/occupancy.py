@@ -20,7 +20,8 @@ Storage: hashed bricks of 8^3 cells (float32 log-odds + int32 change version per
 :mod:`services.mapper.core._kernels`.  Insertion traces all rays into per-scan brick bit masks
 (threads split the rays), merges them, then applies one update per marked cell, brick by brick.
 The result is bit-identical to OctoMap's ``insertPointCloud`` (same float32 log-odds per cell)
-and does not depend on the thread count.
+and does not depend on the thread count.  An optional bounding box (:meth:`OccupancyMap.set_bbx`)
+limits the update as OctoMap's ``useBBXLimit`` and stops each ray where it leaves the box.
 
 Replicas: a consumer of ``MapUpdate`` keeps its own ``OccupancyMap`` and calls
 :meth:`OccupancyMap.set_states`; the shape queries (``any_occupied_*``, ``occupied_within``)
@@ -127,6 +128,8 @@ class OccupancyMap:
         Clamping probabilities (OctoMap's defaults 0.1192, 0.971).
     occupancy_threshold : float
         A cell is occupied when its probability is >= this.
+    bbx_min, bbx_max : (3,) float arrays, optional
+        Insertion bounding box (m, world), see :meth:`set_bbx`.
     threads : int, optional
         Worker threads for scan insertion (default: CPU count, at most 4).  The kernels
         release the GIL; results do not depend on the thread count.
@@ -146,6 +149,8 @@ class OccupancyMap:
         clamp_max: float = 0.971,
         occupancy_threshold: float = 0.5,
         *,
+        bbx_min: npt.ArrayLike | None = None,
+        bbx_max: npt.ArrayLike | None = None,
         threads: int | None = None,
     ) -> None:
         if not (math.isfinite(resolution) and resolution > 0.0):
@@ -176,6 +181,52 @@ class OccupancyMap:
         self._version = 0
         self.scans_inserted = 0
         self._alloc(_INIT_BRICKS, _INIT_HBITS)
+        self._use_box = False
+        self._box_keys = np.zeros(6, dtype=np.int64)
+        self._box_pts = np.zeros(6, dtype=np.float32)
+        self.bbx: tuple[np.ndarray, np.ndarray] | None = None
+        if (bbx_min is None) != (bbx_max is None):
+            raise MapError("give both bbx_min and bbx_max, or neither")
+        if bbx_min is not None:
+            self.set_bbx(bbx_min, bbx_max)
+
+    # ------------------------------------------------------------------ bounding box
+
+    def set_bbx(self, bbx_min: npt.ArrayLike | None, bbx_max: npt.ArrayLike | None) -> None:
+        """Limit scan insertion to an axis box, as OctoMap's ``setBBXMin``/``setBBXMax`` +
+        ``useBBXLimit(true)``; ``set_bbx(None, None)`` removes the limit.
+
+        With a box (corners ``bbx_min``, ``bbx_max`` (3,) m, world): only cells whose key lies
+        between the corners' keys (inclusive) are updated; an endpoint is marked occupied only
+        when the point itself lies in the box (and is a hit); a ray clears cells from its
+        origin on while they are inside the box and stops at the first cell outside it, so
+        rays from an origin outside the box clear nothing.  That is OctoMap 1.10's
+        ``computeUpdate``.  Cells already in the map outside the box are kept.
+
+        Raises
+        ------
+        MapError
+            On non-finite corners, ``bbx_min > bbx_max`` on an axis, or only one corner.
+        """
+        if bbx_min is None and bbx_max is None:
+            with self.lock:
+                self._use_box = False
+                self.bbx = None
+            return
+        if bbx_min is None or bbx_max is None:
+            raise MapError("give both bbx_min and bbx_max, or neither")
+        lo = _as_vec3(bbx_min, "bbx_min").astype(np.float32)
+        hi = _as_vec3(bbx_max, "bbx_max").astype(np.float32)
+        if not (lo <= hi).all():
+            raise MapError(f"bbx_min {lo.tolist()} must be <= bbx_max {hi.tolist()} per axis")
+        # OctoMap keys the corners as floats, like the points
+        klo = self._keys_of(lo.reshape(1, 3))[0]
+        khi = self._keys_of(hi.reshape(1, 3))[0]
+        with self.lock:
+            self._box_keys = np.concatenate([klo, khi]).astype(np.int64)
+            self._box_pts = np.concatenate([lo, hi]).astype(np.float32)
+            self._use_box = True
+            self.bbx = (lo.astype(np.float64), hi.astype(np.float64))
 
     # ------------------------------------------------------------------ storage
 
@@ -316,10 +367,12 @@ class OccupancyMap:
         """Traced per-brick masks of a scan, rays split over :attr:`threads` threads."""
         cuts = self._cuts(len(ends), 8192)
         if len(cuts) <= 2:
-            return kern.trace_scan(o32, ends, hit, self.resolution, self._resfac, True)
+            return kern.trace_scan(o32, ends, hit, self.resolution, self._resfac, True,
+                                   self._box_keys, self._box_pts, self._use_box)
         parts = list(_pool(self.threads).map(
             lambda ab: kern.trace_scan(o32, ends[ab[0]:ab[1]], hit[ab[0]:ab[1]],
-                                       self.resolution, self._resfac, False),
+                                       self.resolution, self._resfac, False, self._box_keys,
+                                       self._box_pts, self._use_box),
             itertools.pairwise(cuts)))
         return kern.merge_masks(np.concatenate([p[0] for p in parts]),
                                 np.concatenate([p[1] for p in parts]))
