@@ -9,7 +9,6 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-
 from tests_support import free_port
 
 REPO = Path(__file__).resolve().parents[1]

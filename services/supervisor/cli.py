@@ -157,7 +157,7 @@ def demo(
     sets: SetOpt = None,
     router: RouterOpt = None,
     run_dir: RunDirOpt = None,
-    speed: SpeedOpt = 4.0,
+    speed: SpeedOpt = 2.0,
     max_wall_s: Annotated[float, typer.Option("--max-wall-s", help="wall-time limit")] = 600.0,
     log_level: LogLevelOpt = "WARNING",
 ) -> None:

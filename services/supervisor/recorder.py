@@ -25,6 +25,9 @@ from common.messages import Path as PathMsg
 
 log = logging.getLogger(__name__)
 
+#: Collision events of one obstacle closer together than this (s) belong to one contact.
+CONTACT_GAP_S = 2.0
+
 
 @dataclass
 class Recording:
@@ -51,6 +54,7 @@ class Recorder:
         self.rec = Recording()
         self._lock = threading.Lock()
         self._last_local: bytes = b""
+        self._last_contact: dict[str, float] = {}
         self.wall_start = time.monotonic()
 
     def on_traffic(self, topic: str, payload: bytes) -> None:
@@ -87,7 +91,13 @@ class Recorder:
         elif topic == "event/collision":
             e = decode(payload, Event)
             with self._lock:
-                r.collisions.append({"stamp": e.stamp, "detail": e.detail, **e.data})
+                # The world repeats the event while a contact lasts: count contacts, not
+                # repeats (a new contact is another obstacle, or the same after a gap).
+                obstacle = str(e.data.get("obstacle", e.detail))
+                last = self._last_contact.get(obstacle)
+                self._last_contact[obstacle] = e.stamp
+                if last is None or e.stamp - last > CONTACT_GAP_S:
+                    r.collisions.append({"stamp": e.stamp, "detail": e.detail, **e.data})
         elif topic == "onboard/state":
             s = decode(payload, OnboardState)
             with self._lock:
@@ -105,11 +115,19 @@ class Recorder:
 
     def fetch_map(self, bus: Bus, timeout_s: float = 60.0) -> MapSnapshot | None:
         """Ask the mapper for its snapshot; ``None`` when it does not answer."""
-        try:
-            snap = bus.get("map", MapSnapshot, timeout_s=timeout_s)
-        except BusTimeout as exc:
-            log.warning("no map snapshot: %s", exc)
-            return None
+        # Without the free-cell centres (the .bt has them): a 20 x 20 m forest has ~2 M free
+        # cells, tens of MB a router may not forward within its query timeout.
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                snap = bus.get("map", MapSnapshot, timeout_s=min(20.0, timeout_s),
+                               parameters="free=0")
+                break
+            except BusTimeout as exc:
+                if time.monotonic() > deadline:
+                    log.warning("no map snapshot: %s", exc)
+                    return None
+                log.info("map snapshot not there yet (%s): asking again", exc)
         (self.run_dir / "map.bt").write_bytes(snap.bt)
         return snap
 

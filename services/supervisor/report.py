@@ -86,7 +86,7 @@ def write_report(
               vmin=0, vmax=1, interpolation="nearest")
     if tree_tops is not None:
         for x, y, r in np.asarray(tree_tops).reshape(-1, 3):
-            ax.add_patch(Circle((x, y), r, color="black", alpha=0.85))
+            ax.add_patch(Circle((x, y), r, color="black", alpha=0.35))
     if len(traj):
         ax.plot(traj[:, 0], traj[:, 1], color="tab:green", lw=1.5, label="trajectory")
         ax.plot(*traj[0, :2], "o", color="tab:green")
@@ -167,6 +167,13 @@ def report_from_run(run_dir: Path, profile: Any, snapshot: Any, summary: dict[st
             if tr else None
     occ = snapshot.occupied if snapshot is not None else np.zeros((0, 3))
     free = snapshot.free if snapshot is not None else None
+    if snapshot is not None and free is None and snapshot.bt:
+        try:
+            from services.mapper.core import OccupancyMap
+
+            free = OccupancyMap.from_bt_bytes(snapshot.bt).free_centers()
+        except Exception as exc:  # best effort: the top view then shows occupied cells only
+            log.warning("cannot read free cells from the snapshot: %s", exc)
     res = snapshot.resolution_m if snapshot is not None else 0.1
     return write_report(run_dir / "report.png", traj, gl, lc, occ, free, res, lo, hi, tops,
                         trunks, summary)

@@ -13,7 +13,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from tests_support import free_port  # type: ignore[import-not-found]
 
 REPO = Path(__file__).resolve().parents[2]
@@ -127,8 +126,8 @@ def test_hil_mocap_stops_mid_flight_holds_then_lands(tmp_path: Path) -> None:
             "services.labsim.params.data_port=0",
             "services.mocap.params.connection=unicast",
             f"services.mocap.params.command_port={cmd_port}",
-            # Motive stops streaming 25 s after it starts: mid-flight.
-            "services.labsim.params.outages_s=[[25.0, 100000.0]]"]
+            # Motive stops streaming 18 s after it starts: mid-flight (take-off is at ~10 s).
+            "services.labsim.params.outages_s=[[18.0, 100000.0]]"]
     res = _up("hil", run, sets, "--max-wall-s", "240")
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:] + _logs(run)
     summary = json.loads((run / "summary.json").read_text())
@@ -138,4 +137,27 @@ def test_hil_mocap_stops_mid_flight_holds_then_lands(tmp_path: Path) -> None:
     assert states.index("FAILSAFE_HOLD") < len(states) - 1
     assert any(s in ("FAILSAFE_LAND", "LANDING") for s in states[states.index("FAILSAFE_HOLD"):])
     assert states[-1] in ("LANDED", "DISARMED"), states
-    assert summary["outcome"].startswith("landed early")
+    onboard_log = (run / "logs" / "onboard.log").read_text()
+    assert "-> FAILSAFE_HOLD: pose stale" in onboard_log, _logs(run)
+    assert summary["collisions"] == 0
+
+
+def test_demo_writes_the_run_directory(tmp_path: Path) -> None:
+    run = tmp_path / "demo"
+    router = f"tcp/127.0.0.1:{free_port('tcp')}"
+    argv = [sys.executable, "-m", "services.cli", "demo", "--router", router, "--run-dir",
+            str(run), "--max-wall-s", "420", "--log-level", "INFO"]
+    for s in _mavlink_sets("world"):
+        argv += ["--set", s]
+    res = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:] + _logs(run)
+    summary = json.loads((run / "summary.json").read_text())
+    for key in ("coverage", "flight_time_s", "path_length_m", "collisions", "wall_time_s"):
+        assert key in summary
+    assert summary["coverage_source"] == "ground truth"
+    assert summary["coverage"] >= 0.95 and summary["collisions"] == 0, summary
+    _tum(run)
+    assert (run / "coverage.csv").read_text().startswith("stamp_s,coverage")
+    png = (run / "report.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 50_000
+    _octomap_cells(run / "map.bt")
