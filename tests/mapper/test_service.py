@@ -322,7 +322,11 @@ def _output(p: subprocess.Popen) -> str:
 @pytest.mark.integration
 @pytest.mark.slow
 def test_sigkill_and_restart_keeps_every_cell(zenoh_endpoint, procs, env, tmp_path) -> None:
-    params = Params()
+    from common.config import load_profile
+
+    # The reference is built with the parameters the service runs with (the sim profile's).
+    params = load_profile("sim").params_for("mapper")
+    assert isinstance(params, Params)
     scans = make_scans(6, n_az=180)
     updates: list[tuple[float, MapUpdate]] = []
     lock = threading.Lock()
