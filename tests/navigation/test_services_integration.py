@@ -156,7 +156,10 @@ def test_services_plan_from_map_pose_and_goal(tmp_path, zenoh_endpoint, procs, e
                 assert p is not None, "no path for the explorer's goal:\n" + _dump(procs[1])
                 np.testing.assert_allclose(p.waypoints[-1], g.position, atol=1e-6)
 
-                # A manual goal behind the trunk: the path goes around it.
+                # A manual goal behind the trunk: the path goes around it.  Updates are
+                # droppable under congestion (bus QoS), so first let one more full map
+                # (every 10th update, ~1 s) reach the planner on this loaded machine.
+                time.sleep(2.5)
                 behind = Goal(stamp=time.time(), goal_id=1000, position=(8.0, 0.0, 1.5),
                               kind="manual")
                 bus.publish("explore/goal", behind)
