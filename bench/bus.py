@@ -51,6 +51,8 @@ def subscriber(endpoint: str, n_pose: int, n_scan: int) -> int:
             lat["pose"].append(time.monotonic() - m.stamp)
 
         def on_scan(m: Scan) -> None:
+            if m.seq < 0:
+                return  # warm-up: first large messages size the transport's buffers
             lat["scan"].append(time.monotonic() - m.stamp)
             if len(lat["scan"]) >= n_scan:
                 done.set()
@@ -79,11 +81,14 @@ def main(argv: list[str] | None = None) -> int:
 
     rng = np.random.default_rng(0)
     scan = _scan(0.0, rng)
-    reps = 50
-    t0 = time.perf_counter()
-    for _ in range(reps):
+    for _ in range(5):  # warm caches and allocator before timing
         decode(encode(scan), Scan)
-    codec_ms = (time.perf_counter() - t0) / reps * 1e3
+    samples = []
+    for _ in range(200):
+        t0 = time.perf_counter()
+        decode(encode(scan), Scan)
+        samples.append(time.perf_counter() - t0)
+    codec_ms = float(np.median(samples)) * 1e3
 
     n_pose = int(200 * args.seconds)
     n_scan = int(10 * args.seconds)
@@ -110,8 +115,15 @@ def main(argv: list[str] | None = None) -> int:
                 nxt += period
                 time.sleep(max(0.0, nxt - time.monotonic()))
             time.sleep(0.3)
-            for _ in range(n_scan):
+            for _ in range(5):
+                warm = _scan(0.0, rng)
+                warm.seq = -1
+                warm.stamp = time.monotonic()
+                pub_scan.put(warm)
+                time.sleep(0.1)
+            for i in range(n_scan):
                 msg = _scan(0.0, rng)
+                msg.seq = i
                 msg.stamp = time.monotonic()
                 pub_scan.put(msg)
                 time.sleep(0.1)
