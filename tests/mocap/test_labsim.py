@@ -237,7 +237,10 @@ def test_emulated_drone_flies_over_mavlink_and_mocap_sees_it() -> None:
         th.join(timeout=15)
     assert not th.is_alive() and not errors
     st = client.bridge.stats
-    assert st.published > 200 and st.dropped == 0
+    # A frame may beat the model definition at start-up (the body's id is not known yet);
+    # nothing else may be refused.
+    assert st.published > 200 and st.dropped - st.no_model_def == 0, st.as_dict()
+    assert st.no_model_def <= 2
 
 
 def test_streamed_markers_sit_on_the_body() -> None:

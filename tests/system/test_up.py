@@ -126,8 +126,11 @@ def test_hil_mocap_stops_mid_flight_holds_then_lands(tmp_path: Path) -> None:
             "services.labsim.params.data_port=0",
             "services.mocap.params.connection=unicast",
             f"services.mocap.params.command_port={cmd_port}",
-            # Motive stops streaming 18 s after it starts: mid-flight (take-off is at ~10 s).
-            "services.labsim.params.outages_s=[[18.0, 100000.0]]"]
+            # The VLP-16 sees the whole small lab from the start, so exploration may end at
+            # once: keep the drone hovering at home instead of landing, so that Motive going
+            # silent 25 s after it started (take-off is at ~10 s) always happens in the air.
+            "services.onboard.params.land_when_done=false",
+            "services.labsim.params.outages_s=[[25.0, 100000.0]]"]
     res = _up("hil", run, sets, "--max-wall-s", "240")
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:] + _logs(run)
     summary = json.loads((run / "summary.json").read_text())
