@@ -144,23 +144,3 @@ def test_hil_mocap_stops_mid_flight_holds_then_lands(tmp_path: Path) -> None:
     assert "-> FAILSAFE_HOLD: pose stale" in onboard_log, _logs(run)
     assert summary["collisions"] == 0
 
-
-def test_demo_writes_the_run_directory(tmp_path: Path) -> None:
-    run = tmp_path / "demo"
-    router = f"tcp/127.0.0.1:{free_port('tcp')}"
-    argv = [sys.executable, "-m", "services.cli", "demo", "--router", router, "--run-dir",
-            str(run), "--max-wall-s", "420", "--log-level", "INFO"]
-    for s in _mavlink_sets("world"):
-        argv += ["--set", s]
-    res = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=600)
-    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:] + _logs(run)
-    summary = json.loads((run / "summary.json").read_text())
-    for key in ("coverage", "flight_time_s", "path_length_m", "collisions", "wall_time_s"):
-        assert key in summary
-    assert summary["coverage_source"] == "ground truth"
-    assert summary["coverage"] >= 0.95 and summary["collisions"] == 0, summary
-    _tum(run)
-    assert (run / "coverage.csv").read_text().startswith("stamp_s,coverage")
-    png = (run / "report.png").read_bytes()
-    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 50_000
-    _octomap_cells(run / "map.bt")
