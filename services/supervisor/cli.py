@@ -90,7 +90,7 @@ def _free_endpoint() -> str:
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
-def _router_for(profile: Supervisor | None, router: str | None, prof_connect: list[str]) -> str:
+def _router_for(router: str | None, prof_connect: list[str]) -> str:
     if router:
         return router
     for ep in prof_connect:
@@ -114,7 +114,7 @@ def _run(profile: str, sets: list[str], router: str | None, run_dir: Path | None
     extra: dict[str, list[str]] = {}
     if speed is not None and "world" in prof.enabled_services():
         extra["world"] = ["--speed", str(speed)]
-    sup = Supervisor(profile, router_listen=_router_for(None, router, prof.zenoh.connect),
+    sup = Supervisor(profile, router_listen=_router_for(router, prof.zenoh.connect),
                      run_dir=out, sets=sets, extra_args=extra)
     install_stop_signals(sup.stop)
     interactive = console.is_terminal
