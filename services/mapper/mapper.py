@@ -21,7 +21,7 @@ from common.codec import decode, encode
 from common.errors import DecodeError, MapError
 from common.messages import MapSnapshot, MapUpdate, Scan
 from services.mapper.core import OccupancyMap, logodds
-from services.mapper.core._kernels import KEY_OFFSET
+from services.mapper.core._kernels import BCELLS, KEY_OFFSET
 from services.mapper.core.bt import encode as bt_encode
 from services.mapper.params import Params
 from services.mapper.store import Store
@@ -45,7 +45,13 @@ def quat_to_matrix(q: tuple[float, float, float, float] | np.ndarray) -> np.ndar
 def make_map(p: Params) -> OccupancyMap:
     """An empty map with the model of ``p``."""
     return OccupancyMap(p.resolution_m, p.prob_hit, p.prob_miss, p.clamp_min, p.clamp_max,
-                        p.occupancy_threshold, bbx_min=p.bbx_min_m, bbx_max=p.bbx_max_m)
+                        p.occupancy_threshold, bbx_min=p.bbx_min_m, bbx_max=p.bbx_max_m,
+                        reserve_bricks=reserve_bricks(p.reserve_mb))
+
+
+def reserve_bricks(reserve_mb: float) -> int:
+    """Bricks of map memory in ``reserve_mb`` MiB (log-odds and versions: 4 KiB a brick)."""
+    return int(reserve_mb * (1 << 20)) // (4 * BCELLS)
 
 
 def scan_to_world(scan: Scan) -> tuple[np.ndarray, np.ndarray]:

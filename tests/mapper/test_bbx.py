@@ -138,3 +138,15 @@ def test_bad_bbx_is_rejected() -> None:
     with pytest.raises(MapError, match="shape"):
         m.set_bbx([0.0, 0.0], [1.0, 1.0, 1.0])
     assert m.bbx is None
+
+
+@pytest.mark.slow
+def test_bbx_threaded_insertion_matches_octomap() -> None:
+    # > 2 x 8192 rays: two tracing threads, each ray stopped where it leaves the box
+    ours = OccupancyMap(RES, bbx_min=BOX_LO, bbx_max=BOX_HI, threads=2)
+    tree = octree_with_bbx(BOX_LO, BOX_HI)
+    for o in (np.array([0.13, -0.27, 1.71]), np.array([-4.6, 3.9, 2.2])):
+        pts = forest_scan(o, n_az=1200)
+        ours.insert_scan(pts, o, 30.0)
+        tree.insertPointCloud(pts, o, maxrange=30.0)
+    assert assert_same_cells(ours, tree) > 50_000

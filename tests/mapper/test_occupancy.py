@@ -364,3 +364,62 @@ def test_arrays_round_trip_is_exact() -> None:
     k2, v2 = back.to_arrays()
     order1, order2 = np.lexsort(keys.T), np.lexsort(k2.T)
     assert np.array_equal(keys[order1], k2[order2]) and np.array_equal(vals[order1], v2[order2])
+
+
+# --------------------------------------------------------------------------- insertion paths
+
+
+def _vs_octomap(maps: list[OccupancyMap], scans: list[tuple[np.ndarray, np.ndarray]],
+                max_range: float = 30.0) -> int:
+    tree = octomap.OcTree(0.1)
+    for pts, o in scans:
+        tree.insertPointCloud(pts, o, maxrange=max_range)
+        for m in maps:
+            m.insert_scan(pts, o, max_range)
+    centres, values = octomap_cells(tree, 0.1)
+    for m in maps:
+        assert m.known_count() == len(centres)
+        assert np.array_equal(m.log_odds(centres), values)
+    return len(centres)
+
+
+@pytest.mark.slow
+def test_dense_and_hashed_tracing_agree_with_octomap(monkeypatch) -> None:
+    # the dense scratch grid serves scans with a range limit; a scan whose brick box is too
+    # large takes the hashed path: force it and compare both with OctoMap
+    from services.mapper.core import _kernels as kern
+
+    pts, o = small_forest_scan(n_az=1200, seed=5)
+    dense = [OccupancyMap(0.1, threads=t) for t in (1, 2)]
+    n = _vs_octomap(dense, [(pts, o), (pts + 0.31, o + 0.31)])
+    monkeypatch.setattr(kern, "DENSE_MAX_BRICKS", 0)
+    hashed = [OccupancyMap(0.1, threads=t) for t in (1, 2)]
+    assert _vs_octomap(hashed, [(pts, o), (pts + 0.31, o + 0.31)]) == n > 100_000
+
+
+@pytest.mark.slow
+def test_one_sided_scan_splits_along_y_and_agrees_with_octomap() -> None:
+    # every ray points to +x: the two tracing threads then split the rays by their y sign
+    pts, o = small_forest_scan(n_az=2400, seed=7)
+    d = pts - o
+    pts = pts[d[:, 0] > 0.05]
+    assert len(pts) > 2 * 8192
+    assert _vs_octomap([OccupancyMap(0.1, threads=2)], [(pts, o)]) > 10_000
+
+
+@pytest.mark.slow
+def test_reserve_ahead_of_growth_changes_nothing() -> None:
+    # a small reserve that each scan outgrows, a tiny initial pool that must grow mid-scan,
+    # and a filler racing the insertions: the cells stay OctoMap's
+    pts, o = small_forest_scan(n_az=1200, seed=9)
+    maps = [OccupancyMap(0.1, reserve_bricks=r) for r in (0, 500, 200_000)]
+    maps[1]._alloc(64, 6)
+    maps[1]._top_up()
+    assert maps[2].wait_reserve(60.0) and maps[2]._ready == 200_000
+    scans = [(pts + 0.4 * k, o + 0.4 * k) for k in range(3)]
+    _vs_octomap(maps, scans)
+    assert maps[1].wait_reserve(60.0)
+    nb = int(maps[1]._meta[0])
+    assert maps[1]._ready >= nb + 250  # topped up again after the scans
+    with pytest.raises(MapError, match="reserve_bricks"):
+        OccupancyMap(0.1, reserve_bricks=-1)

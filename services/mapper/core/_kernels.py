@@ -27,8 +27,12 @@ from __future__ import annotations
 
 import math
 
+import llvmlite.ir as llir
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.core import cgutils
+from numba.cpython.unsafe.numbers import trailing_zeros
+from numba.extending import intrinsic
 
 KEY_OFFSET = 32768
 KEY_LIMIT = 65536
@@ -47,6 +51,26 @@ _DEBRUIJN = np.array([0, 1, 48, 2, 57, 49, 28, 3, 61, 58, 50, 42, 38, 29, 17, 4,
                       53, 51, 43, 22, 45, 39, 33, 30, 24, 18, 12, 5, 63, 47, 56, 27, 60, 41, 37,
                       16, 54, 35, 52, 21, 44, 32, 23, 11, 46, 26, 40, 15, 34, 20, 31, 10, 25, 14,
                       19, 9, 13, 8, 7, 6], dtype=np.int64)
+
+
+
+@intrinsic
+def _prefetch(typingctx, arr, idx):
+    """``llvm.prefetch`` of ``arr[idx]`` (read, high locality) for a 1-D array."""
+    def codegen(context, builder, sig, args):
+        aryty = sig.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]],
+                                       wraparound=False, boundscheck=False)
+        i8p = llir.IntType(8).as_pointer()
+        i32 = llir.IntType(32)
+        fnty = llir.FunctionType(llir.VoidType(), [i8p, i32, i32, i32])
+        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0i8")
+        builder.call(fn, [builder.bitcast(ptr, i8p), llir.Constant(i32, 0),
+                          llir.Constant(i32, 3), llir.Constant(i32, 1)])
+        return context.get_dummy_value()
+    return types.void(arr, idx), codegen
+
 
 M_NB = 0
 M_KNOWN = 1
@@ -203,6 +227,61 @@ def _local_grow(lh_keys, lh_vals, lkeys, lmarks, n):
         hk[s] = nk[j]
         hv[s] = j
     return hk, hv, nk, nm
+
+
+@njit(cache=True, inline="always")
+def _ray_setup(ends, i, ox, oy, oz, kox, koy, koz, resolution, resfac, halfres):
+    """Per-ray DDA state as OctoMap's ``computeRayKeys`` sets it up.
+
+    Returns ``(ok, need, kex, key_, kez, s0, s1, s2, t0, t1, t2, e0, e1, e2, flen, guard)``;
+    ``ok`` is False for a ray OctoMap skips (end outside the key space, or in the origin cell).
+    ``need`` bounds the bricks the ray can visit.
+    """
+    kex = _key(ends[i, 0], resfac)
+    key_ = _key(ends[i, 1], resfac)
+    kez = _key(ends[i, 2], resfac)
+    ok = not (kex < 0 or key_ < 0 or kez < 0 or kex >= KEY_LIMIT or key_ >= KEY_LIMIT
+              or kez >= KEY_LIMIT or (kex == kox and key_ == koy and kez == koz))
+    need = 4 + (abs((kex >> BSHIFT) - (kox >> BSHIFT)) + abs((key_ >> BSHIFT) - (koy >> BSHIFT))
+                + abs((kez >> BSHIFT) - (koz >> BSHIFT)))
+    dx = ends[i, 0] - ox
+    dy = ends[i, 1] - oy
+    dz = ends[i, 2] - oz
+    length = np.float32(math.sqrt(np.float64(dx * dx + dy * dy + dz * dz)))
+    if not ok:
+        length = np.float32(1.0)
+    d0 = dx / length
+    d1 = dy / length
+    d2 = dz / length
+    # step, first border crossing (tMax) and crossing period (tDelta) per axis, in
+    # OctoMap's precision: voxel border in double, half resolution rounded to float
+    s0 = 0
+    t0 = _MAXF
+    e0 = _MAXF
+    if d0 != 0.0:
+        s0 = 1 if d0 > 0.0 else -1
+        b = (np.float64(kox - KEY_OFFSET) + 0.5) * resolution + s0 * halfres
+        t0 = (b - np.float64(ox)) / np.float64(d0)
+        e0 = resolution / abs(np.float64(d0))
+    s1 = 0
+    t1 = _MAXF
+    e1 = _MAXF
+    if d1 != 0.0:
+        s1 = 1 if d1 > 0.0 else -1
+        b = (np.float64(koy - KEY_OFFSET) + 0.5) * resolution + s1 * halfres
+        t1 = (b - np.float64(oy)) / np.float64(d1)
+        e1 = resolution / abs(np.float64(d1))
+    s2 = 0
+    t2 = _MAXF
+    e2 = _MAXF
+    if d2 != 0.0:
+        s2 = 1 if d2 > 0.0 else -1
+        b = (np.float64(koz - KEY_OFFSET) + 0.5) * resolution + s2 * halfres
+        t2 = (b - np.float64(oz)) / np.float64(d2)
+        e2 = resolution / abs(np.float64(d2))
+    guard = 2 * (abs(kex - kox) + abs(key_ - koy) + abs(kez - koz)) + 8
+    return (ok, need, kex, key_, kez, s0, s1, s2, t0, t1, t2, e0, e1, e2, np.float64(length),
+            guard)
 
 
 @njit(cache=True, nogil=True)
@@ -396,6 +475,265 @@ def _trace_inner(origin, ends, hit, resolution, resfac, lkeys, lmarks, lh_keys, 
     st[2] = nl
 
 
+DENSE_MAX_BRICKS = 1 << 20  # 128 MiB of scratch masks at most; longer scans use the hash path
+
+
+@njit(cache=True, nogil=True)
+def scan_grid(origin, ends, resfac):
+    """Brick box of a scan: ``(g0, g1, g2, n0, n1, n2)``, the lowest brick coordinates (one
+    brick of margin) and the extent per axis, covering the origin and every end point."""
+    g = np.zeros(6, dtype=np.int64)
+    lo_b = np.empty(3, dtype=np.int64)
+    hi_b = np.empty(3, dtype=np.int64)
+    for d in range(3):
+        k = _key(origin[d], resfac)
+        lo_b[d] = k
+        hi_b[d] = k
+    for i in range(ends.shape[0]):
+        for d in range(3):
+            k = _key(ends[i, d], resfac)
+            lo_b[d] = min(lo_b[d], k)
+            hi_b[d] = max(hi_b[d], k)
+    for d in range(3):
+        g[d] = (max(lo_b[d], 0) >> BSHIFT) - 1
+        g[3 + d] = (min(hi_b[d], KEY_LIMIT - 1) >> BSHIFT) - g[d] + 2
+    return g
+
+
+@njit(cache=True, nogil=True)
+def _dense_rays(origin, ends, hit, resolution, resfac, g, dense, touched, box, pbox, use_box):
+    """Mark a scan into a dense brick-major bit grid (the fast path of :func:`trace_scan`).
+
+    ``dense`` is (>= n0*n1*n2, 2*WORDS) uint64 laid out like the per-brick masks, ``touched``
+    flags the bricks written.  Keys are taken relative to the grid's corner: its corner is a
+    multiple of the brick size, so the low key bits (the cell inside the brick) are unchanged
+    and each step needs no bounds check, no brick lookup and few live registers.
+    """
+    flat = dense.reshape(-1)
+    n = ends.shape[0]
+    rx = g[0] << BSHIFT
+    ry = g[1] << BSHIFT
+    rz = g[2] << BSHIFT
+    sy = g[4] * g[5]
+    sz = g[5]
+    vol = np.uint64(g[3] * sy)
+    for i in range(n):
+        if not hit[i]:
+            continue
+        kx = _key(ends[i, 0], resfac)
+        ky = _key(ends[i, 1], resfac)
+        kz = _key(ends[i, 2], resfac)
+        if kx < 0 or ky < 0 or kz < 0 or kx >= KEY_LIMIT or ky >= KEY_LIMIT or kz >= KEY_LIMIT:
+            continue
+        if use_box and not (pbox[0] <= ends[i, 0] <= pbox[3] and pbox[1] <= ends[i, 1] <= pbox[4]
+                            and pbox[2] <= ends[i, 2] <= pbox[5]):
+            continue  # OctoMap marks an endpoint only when the point is inside the box
+        x = kx - rx
+        y = ky - ry
+        z = kz - rz
+        gi = (x >> BSHIFT) * sy + (y >> BSHIFT) * sz + (z >> BSHIFT)
+        touched[gi] = 1
+        flat[np.uint64(gi * (2 * WORDS) + (z & BMASK))] |= _U1 << np.uint64(
+            (x & BMASK) | ((y & BMASK) << BSHIFT))
+    ox = origin[0]
+    oy = origin[1]
+    oz = origin[2]
+    kox = _key(ox, resfac)
+    koy = _key(oy, resfac)
+    koz = _key(oz, resfac)
+    if (kox < 0 or koy < 0 or koz < 0 or kox >= KEY_LIMIT or koy >= KEY_LIMIT
+            or koz >= KEY_LIMIT):
+        return  # OctoMap inserts no ray from an origin outside the key space
+    if use_box and not (box[0] <= kox <= box[3] and box[1] <= koy <= box[4]
+                        and box[2] <= koz <= box[5]):
+        return  # every ray starts outside the box, where OctoMap stops clearing at once
+    # the box in grid-relative keys (only read when use_box)
+    bx0 = box[0] - rx
+    by0 = box[1] - ry
+    bz0 = box[2] - rz
+    bx1 = box[3] - rx
+    by1 = box[4] - ry
+    bz1 = box[5] - rz
+    halfres = np.float64(np.float32(resolution * 0.5))
+    for i in range(n):
+        r = _ray_setup(ends, i, ox, oy, oz, kox, koy, koz, resolution, resfac, halfres)
+        if not r[0]:
+            continue
+        ex = r[2] - rx
+        ey = r[3] - ry
+        ez = r[4] - rz
+        s0 = r[5]
+        s1 = r[6]
+        s2 = r[7]
+        t0 = r[8]
+        t1 = r[9]
+        t2 = r[10]
+        e0 = r[11]
+        e1 = r[12]
+        e2 = r[13]
+        flen = r[14]
+        guard = r[15]
+        x = kox - rx
+        y = koy - ry
+        z = koz - rz
+        # Steps each axis may still take inside the box: every axis moves monotonically, so
+        # "the cell is outside the box" is "some axis ran out of steps" (one counter per step
+        # instead of six compares).
+        big = np.int64(1) << 40
+        cx = big
+        cy = big
+        cz = big
+        if use_box:
+            cx = (bx1 - x) if s0 > 0 else (x - bx0)
+            cy = (by1 - y) if s1 > 0 else (y - by0)
+            cz = (bz1 - z) if s2 > 0 else (z - bz0)
+        # Each step moves one axis one cell towards the end cell, so the ray can only be at
+        # the end cell after exactly ``left`` steps (and never once an axis overshoots): the
+        # end test is a countdown, the coordinates are compared once.
+        left = abs(ex - x) + abs(ey - y) + abs(ez - z)
+        # Far from the end cell neither exit test can fire: with >= 4 steps left some axis
+        # still has a whole cell to cross, i.e. >= one resolution of ray length, which no
+        # rounding of t or of the float32 length comes near.  So the bulk of the ray runs
+        # without them, and the last steps run the exact loop.
+        while left > 8:
+            gi = (x >> BSHIFT) * sy + (y >> BSHIFT) * sz + (z >> BSHIFT)
+            ugi = np.uint64(gi)
+            if ugi >= vol:
+                left = -1
+                break
+            touched[ugi] = 1
+            flat[ugi * np.uint64(2 * WORDS) + np.uint64(WORDS + (z & BMASK))] |= _U1 << np.uint64(
+                (x & BMASK) | ((y & BMASK) << BSHIFT))
+            if t0 < t1:
+                if t0 < t2:
+                    x += s0
+                    t0 += e0
+                    cx -= 1
+                    if cx < 0:
+                        left = -1
+                        break
+                else:
+                    z += s2
+                    t2 += e2
+                    cz -= 1
+                    if cz < 0:
+                        left = -1
+                        break
+            else:
+                if t1 < t2:
+                    y += s1
+                    t1 += e1
+                    cy -= 1
+                    if cy < 0:
+                        left = -1
+                        break
+                else:
+                    z += s2
+                    t2 += e2
+                    cz -= 1
+                    if cz < 0:
+                        left = -1
+                        break
+            left -= 1
+            guard -= 1
+        if left < 0:
+            continue
+        while True:
+            gi = (x >> BSHIFT) * sy + (y >> BSHIFT) * sz + (z >> BSHIFT)
+            ugi = np.uint64(gi)
+            if ugi >= vol:
+                break  # float overshoot past the grid's margin: never seen, but stay in bounds
+            touched[ugi] = 1
+            flat[ugi * np.uint64(2 * WORDS) + np.uint64(WORDS + (z & BMASK))] |= _U1 << np.uint64(
+                (x & BMASK) | ((y & BMASK) << BSHIFT))
+            # advance along the axis whose border comes first (OctoMap's tie order)
+            if t0 < t1:
+                if t0 < t2:
+                    x += s0
+                    t0 += e0
+                    cx -= 1
+                    if cx < 0:
+                        break  # left the (convex) box: OctoMap stops clearing this ray here
+                else:
+                    z += s2
+                    t2 += e2
+                    cz -= 1
+                    if cz < 0:
+                        break
+            else:
+                if t1 < t2:
+                    y += s1
+                    t1 += e1
+                    cy -= 1
+                    if cy < 0:
+                        break
+                else:
+                    z += s2
+                    t2 += e2
+                    cz -= 1
+                    if cz < 0:
+                        break
+            left -= 1
+            if left == 0 and x == ex and y == ey and z == ez:
+                break
+            if min(t0, min(t1, t2)) > flen:
+                break
+            guard -= 1
+            if guard < 0:
+                break
+
+
+@njit(cache=True, nogil=True)
+def _dense_collect(g, dense, touched, finalize):
+    """The touched bricks of the dense grid as ``(bkeys, masks)``; clears what it read, so
+    the scratch grid is all zero again for the next scan."""
+    vol = g[3] * g[4] * g[5]
+    m = 0
+    for gi in range(vol):
+        if touched[gi]:
+            m += 1
+    keys = np.empty(m, dtype=np.int64)
+    masks = np.empty((m, 2 * WORDS), dtype=np.uint64)
+    j = 0
+    sy = g[4] * g[5]
+    sz = g[5]
+    for gi in range(vol):
+        if not touched[gi]:
+            continue
+        touched[gi] = 0
+        bx = gi // sy
+        rem = gi - bx * sy
+        by = rem // sz
+        bz = rem - by * sz
+        keys[j] = _pack(bx + g[0], by + g[1], bz + g[2])
+        for w in range(2 * WORDS):
+            masks[j, w] = dense[gi, w]
+            dense[gi, w] = 0
+        if finalize:
+            for w in range(WORDS):
+                masks[j, WORDS + w] &= ~masks[j, w]
+        j += 1
+    return keys, masks
+
+
+def trace_scan_dense(origin, ends, hit, resolution, resfac, finalize, box, pbox, use_box,
+                     scratch):
+    """:func:`trace_scan` through a reusable dense scratch grid: same result, a fraction of
+    the work per ray step.  ``scratch`` is a list ``[dense, touched]`` (all zero, or None) that
+    is grown here as needed; returns None when the scan's brick box is too large for it."""
+    g = scan_grid(origin, ends, resfac)
+    vol = int(g[3] * g[4] * g[5])
+    if vol > DENSE_MAX_BRICKS or min(g[3], g[4], g[5]) <= 0:
+        return None
+    if scratch[0] is None or scratch[0].shape[0] < vol:
+        cap = max(vol, 1 << 14)
+        scratch[0] = np.zeros((cap, 2 * WORDS), dtype=np.uint64)
+        scratch[1] = np.zeros(cap, dtype=np.uint8)
+    _dense_rays(origin, ends, hit, resolution, resfac, g, scratch[0], scratch[1], box, pbox,
+                use_box)
+    return _dense_collect(g, scratch[0], scratch[1], finalize)
+
+
 @njit(cache=True, nogil=True)
 def trace_scan(origin, ends, hit, resolution, resfac, finalize, box, pbox, use_box):
     """Cells one scan touches, as per-brick bit masks (OctoMap's computeUpdate).
@@ -487,6 +825,50 @@ def merge_masks(keys, marks):
     return out_k[:m], out_m[:m]
 
 
+@njit(cache=True, nogil=True)
+def merge_halves(ka, ma, kb, mb, axis, slab):
+    """Join the traces of the two half-spaces of one scan (rays split by the sign of their
+    direction along ``axis``), then drop every occupied bit from the free masks.
+
+    Only bricks whose coordinate along ``axis`` equals ``slab`` (the origin's brick) can be in
+    both halves, so only those are matched; everything else is concatenated.
+    """
+    na = ka.shape[0]
+    nb = kb.shape[0]
+    shift = 16 * axis
+    cap = 16
+    while cap < 4 * (na + 1):
+        cap *= 2
+    hk = np.full(cap, -1, dtype=np.int64)
+    hv = np.full(cap, -1, dtype=np.int32)
+    for i in range(na):
+        if ((ka[i] >> shift) & 0xFFFF) == slab:
+            s = _local_slot(hk, ka[i])
+            hk[s] = ka[i]
+            hv[s] = i
+    out_k = np.empty(na + nb, dtype=np.int64)
+    out_m = np.empty((na + nb, 2 * WORDS), dtype=np.uint64)
+    out_k[:na] = ka
+    out_m[:na] = ma
+    m = na
+    for i in range(nb):
+        if ((kb[i] >> shift) & 0xFFFF) == slab:
+            s = _local_slot(hk, kb[i])
+            if hk[s] == kb[i]:
+                j = hv[s]
+                for w in range(2 * WORDS):
+                    out_m[j, w] |= mb[i, w]
+                continue
+        out_k[m] = kb[i]
+        for w in range(2 * WORDS):
+            out_m[m, w] = mb[i, w]
+        m += 1
+    for j in range(m):
+        for w in range(WORDS):
+            out_m[j, WORDS + w] &= ~out_m[j, w]
+    return out_k[:m], out_m[:m]
+
+
 @njit(cache=True)
 def alloc_bricks(hkeys, hvals, hbits, bkeys, meta, cap_b, lkeys, bidx, isnew, start):
     """Brick index of every key in ``lkeys`` into ``bidx``, registering absent ones (``isnew``;
@@ -527,26 +909,44 @@ def apply_masks(lo, ver, bver, bocc, bknown, bidx, isnew, lmarks, j0, j1, delta_
     clamping bound in the update's direction, add, clamp).  Touches only those bricks, so
     disjoint ranges may run in parallel.  Returns (known cells added, occupied cells added).
     """
+    # Flat views and unsigned indices: numba then emits no negative-index wraparound per access,
+    # which is a measurable share of this loop's instructions.
+    flo = lo.reshape(-1)
+    fver = ver.reshape(-1)
+    fmk = lmarks.reshape(-1)
     n_known = 0
     n_occ = 0
     for j in range(j0, j1):
         b = bidx[j]
+        base = np.uint64(b) * np.uint64(BCELLS)
+        if j + 2 < j1:
+            # The cells of a brick are updated through data-dependent branches, whose
+            # mispredictions squash the loads queued behind them; prefetching the next
+            # brick but one's marked cache lines (16 cells each) now keeps those misses in flight.
+            nbase = np.uint64(bidx[j + 2]) * np.uint64(BCELLS)
+            nrow = np.uint64(j + 2) * np.uint64(2 * WORDS)
+            for w in range(WORDS):
+                word = fmk[nrow + np.uint64(w)] | fmk[nrow + np.uint64(WORDS + w)]
+                for q in range(4):
+                    if (word >> np.uint64(16 * q)) & np.uint64(0xFFFF):
+                        _prefetch(flo, nbase + np.uint64(w * 64 + q * 16))
         if isnew[j]:
             for c in range(BCELLS):
-                lo[b, c] = np.float32(np.nan)
+                flo[base + np.uint64(c)] = np.float32(np.nan)
         d_known = 0
         d_occ = 0
         changed = False
+        mrow = np.uint64(j) * np.uint64(2 * WORDS)
         for half in range(2):
             delta = delta_hit if half == 0 else delta_miss
             up = half == 0
             for w in range(WORDS):
-                word = lmarks[j, half * WORDS + w]
+                word = fmk[mrow + np.uint64(half * WORDS + w)]
+                wbase = base + np.uint64(w * 64)
                 while word:
-                    low = word & (~word + _U1)
-                    c = w * 64 + _DEBRUIJN[np.int64((low * _DEBRUIJN_MUL) >> np.uint64(58))]
-                    word ^= low
-                    old = lo[b, c]
+                    ci = wbase + np.uint64(trailing_zeros(word))
+                    word &= word - _U1
+                    old = flo[ci]
                     if old != old:
                         old_cls = 0
                         new = np.float32(0.0) + delta
@@ -563,10 +963,10 @@ def apply_masks(lo, ver, bver, bocc, bknown, bidx, isnew, lmarks, j0, j1, delta_
                         new = clamp_lo
                     elif new > clamp_hi:
                         new = clamp_hi
-                    lo[b, c] = new
+                    flo[ci] = new
                     new_cls = 1 if new >= thr else -1
                     if new_cls != old_cls:
-                        ver[b, c] = version
+                        fver[ci] = version
                         changed = True
                         if new_cls == 1:
                             d_occ += 1

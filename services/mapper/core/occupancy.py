@@ -131,8 +131,13 @@ class OccupancyMap:
     bbx_min, bbx_max : (3,) float arrays, optional
         Insertion bounding box (m, world), see :meth:`set_bbx`.
     threads : int, optional
-        Worker threads for scan insertion (default: CPU count, at most 4).  The kernels
-        release the GIL; results do not depend on the thread count.
+        Worker threads for scan insertion (default: CPU count, at most 4; ray tracing uses
+        two).  The kernels release the GIL; results do not depend on the thread count.
+    reserve_bricks : int, optional
+        Brick rows (4 KiB each) that a background thread keeps initialised ahead of the
+        allocation frontier (default 0: none).  New bricks then cost no page faults and no
+        initialisation inside :meth:`insert_scan`; on a virtual machine first-touch faults
+        cost more than the ray tracing of a scan.  :meth:`wait_reserve` waits for it.
 
     Notes
     -----
@@ -152,6 +157,7 @@ class OccupancyMap:
         bbx_min: npt.ArrayLike | None = None,
         bbx_max: npt.ArrayLike | None = None,
         threads: int | None = None,
+        reserve_bricks: int = 0,
     ) -> None:
         if not (math.isfinite(resolution) and resolution > 0.0):
             raise MapError(f"resolution must be a positive number of metres, got {resolution}")
@@ -177,7 +183,13 @@ class OccupancyMap:
         self._l_max = logodds(clamp_max)
         self._l_thr = logodds(occupancy_threshold)
         self.threads = max(1, int(threads if threads else min(os.cpu_count() or 1, 4)))
+        if not 0 <= int(reserve_bricks) <= _INIT_BRICKS:
+            raise MapError(f"reserve_bricks must be in [0, {_INIT_BRICKS}], got {reserve_bricks}")
         self.lock = threading.RLock()
+        self._reserve = int(reserve_bricks)
+        self._ready = 0  # rows [0, _ready) are initialised (NaN log-odds, faulted versions)
+        self._filler: threading.Thread | None = None
+        self._scratch: list[list[np.ndarray | None]] = [[None, None], [None, None]]
         self._version = 0
         self.scans_inserted = 0
         self._alloc(_INIT_BRICKS, _INIT_HBITS)
@@ -189,6 +201,7 @@ class OccupancyMap:
             raise MapError("give both bbx_min and bbx_max, or neither")
         if bbx_min is not None:
             self.set_bbx(bbx_min, bbx_max)
+        self._top_up()
 
     # ------------------------------------------------------------------ bounding box
 
@@ -241,6 +254,7 @@ class OccupancyMap:
         self._bocc = np.zeros(nb, dtype=np.int32)
         self._bknown = np.zeros(nb, dtype=np.int32)
         self._meta = np.zeros(4, dtype=np.int64)
+        self._ready = 0
 
     def _grow(self, extra: int) -> None:
         """Make room for at least ``extra`` more bricks (pool and hash table)."""
@@ -266,12 +280,53 @@ class OccupancyMap:
             self._bver = grow(self._bver, 0)
             self._bocc = grow(self._bocc, 0)
             self._bknown = grow(self._bknown, 0)
+            # rows below the old frontier were initialised and are copied; rows allocated
+            # since (this scan's, initialised later by apply_masks) and the fresh tail are not
+            self._ready = min(self._ready, nb)
         hbits = self._hbits
         while need > (1 << hbits) // 2:
             hbits += 1
         if hbits != self._hbits:
             self._hkeys, self._hvals = kern.rehash(self._bkeys, nb, hbits)
             self._hbits = hbits
+
+    def _top_up(self) -> None:
+        """Start the background filler when the initialised reserve runs below half."""
+        if self._reserve <= 0:
+            return
+        with self.lock:
+            nb = int(self._meta[kern.M_NB])
+            low = self._ready - nb < self._reserve // 2 and self._ready < self._lo.shape[0]
+            if not low or (self._filler is not None and self._filler.is_alive()):
+                return
+            self._filler = threading.Thread(target=self._fill, name="occmap-reserve",
+                                            daemon=True)
+            self._filler.start()
+
+    def _fill(self) -> None:
+        # Small chunks under the map lock: a writer or reader waits for one chunk at most
+        # (~1 ms), and the filler never initialises a row that a brick already uses.
+        chunk = 256
+        while True:
+            with self.lock:
+                nb = int(self._meta[kern.M_NB])
+                target = min(self._lo.shape[0], nb + self._reserve)
+                a = max(self._ready, nb)
+                if a >= target:
+                    return
+                b = min(target, a + chunk)
+                self._lo[a:b] = np.nan
+                self._ver[a:b] = 0
+                self._ready = b
+
+    def wait_reserve(self, timeout_s: float = 10.0) -> bool:
+        """Wait until the background filler has initialised the reserve (see
+        ``reserve_bricks``); returns False when ``timeout_s`` passed first."""
+        t = self._filler
+        if t is not None:
+            t.join(timeout_s)
+            return not t.is_alive()
+        return True
 
     def _keys_of(self, points: np.ndarray) -> np.ndarray:
         # float32 first: OctoMap keys points stored as float
@@ -343,6 +398,7 @@ class OccupancyMap:
                 if start >= len(lkeys):
                     break
                 self._grow(len(lkeys) - start)
+            isnew &= bidx >= self._ready
             args = (self._lo, self._ver, self._bver, self._bocc, self._bknown, bidx, isnew,
                     lmarks)
             tail = (self._l_hit, self._l_miss, self._l_min, self._l_max, self._l_thr,
@@ -357,6 +413,7 @@ class OccupancyMap:
             self._meta[kern.M_KNOWN] += sum(p[0] for p in parts)
             self._meta[kern.M_OCC] += sum(p[1] for p in parts)
             self.scans_inserted += 1
+        self._top_up()
 
     def _cuts(self, n: int, min_chunk: int) -> list[int]:
         k = max(1, min(self.threads, n // min_chunk))
@@ -364,18 +421,37 @@ class OccupancyMap:
 
     def _trace(self, o32: np.ndarray, ends: np.ndarray,
                hit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Traced per-brick masks of a scan, rays split over :attr:`threads` threads."""
-        cuts = self._cuts(len(ends), 8192)
-        if len(cuts) <= 2:
-            return kern.trace_scan(o32, ends, hit, self.resolution, self._resfac, True,
-                                   self._box_keys, self._box_pts, self._use_box)
-        parts = list(_pool(self.threads).map(
-            lambda ab: kern.trace_scan(o32, ends[ab[0]:ab[1]], hit[ab[0]:ab[1]],
-                                       self.resolution, self._resfac, False, self._box_keys,
-                                       self._box_pts, self._use_box),
-            itertools.pairwise(cuts)))
-        return kern.merge_masks(np.concatenate([p[0] for p in parts]),
-                                np.concatenate([p[1] for p in parts]))
+        """Traced per-brick masks of a scan, on two threads when there are enough rays.
+
+        The rays are split by the sign of their x (or y) direction: each half stays in its
+        half-space of the origin, so the two traces share only the bricks of the origin's slab
+        and joining them is cheap (splitting by index would make both traces cover the same
+        bricks near the sensor, and the join a full hash merge).
+        """
+        n = len(ends)
+        if self.threads < 2 or n < 2 * 8192:
+            return self._trace_part(0, o32, ends, hit, True)
+        pos = [ends[:, a] >= o32[a] for a in (0, 1)]
+        counts = [int(np.count_nonzero(p)) for p in pos]
+        axis = 0 if abs(2 * counts[0] - n) <= abs(2 * counts[1] - n) else 1
+        sel = pos[axis]
+        halves = ((ends[sel], hit[sel]), (ends[~sel], hit[~sel]))
+        (ka, ma), (kb, mb) = _pool(self.threads).map(
+            lambda k: self._trace_part(k, o32, halves[k][0], halves[k][1], False), (0, 1))
+        slab = (math.floor(self._resfac * float(o32[axis])) + kern.KEY_OFFSET) >> kern.BSHIFT
+        return kern.merge_halves(ka, ma, kb, mb, axis, slab)
+
+    def _trace_part(self, k: int, o32: np.ndarray, ends: np.ndarray, hit: np.ndarray,
+                    finalize: bool) -> tuple[np.ndarray, np.ndarray]:
+        # the dense scratch grid of worker k (kept between scans: allocating and faulting in
+        # megabytes per scan would cost more than the tracing), else the hashed path
+        res = kern.trace_scan_dense(o32, ends, hit, self.resolution, self._resfac, finalize,
+                                    self._box_keys, self._box_pts, self._use_box,
+                                    self._scratch[k])
+        if res is not None:
+            return res
+        return kern.trace_scan(o32, ends, hit, self.resolution, self._resfac, finalize,
+                               self._box_keys, self._box_pts, self._use_box)
 
     # ------------------------------------------------------------------ point queries
 
@@ -578,6 +654,7 @@ class OccupancyMap:
             v = self._version
             self._alloc(_INIT_BRICKS, _INIT_HBITS)
             self._version = v
+        self._top_up()
 
     # ------------------------------------------------------------------ .bt files
 
