@@ -18,7 +18,11 @@ def sync_replica(ctx: ServiceContext, replica: MapReplica, timeout_s: float = 2.
     Returns whether a snapshot was loaded; ``map/update`` messages fill in the rest either way.
     """
     try:
-        snap = ctx.bus.get("map", MapSnapshot, timeout_s=timeout_s)
+        if replica.track_states:
+            snap = ctx.bus.get("map", MapSnapshot, timeout_s=timeout_s)
+        else:
+            # Occupied cells only: the free ones are most of a map's bytes.
+            snap = ctx.bus.get("map", MapSnapshot, timeout_s=timeout_s, parameters="free=0")
     except BusTimeout as exc:
         log.info("no map snapshot yet (%s): starting from an empty map", exc)
         return False

@@ -26,13 +26,17 @@ from services.local_planner.params import Params
 
 log = logging.getLogger(__name__)
 
+#: A publication later than this many periods after the previous one is logged.
+LATE_PERIODS = 3.0
+
 
 class LocalNode:
     """State shared between the bus callbacks and the publishing loop."""
 
     def __init__(self, params: Params, resolution_m: float = 0.1) -> None:
         self.p = params
-        self.replica = MapReplica(resolution_m, None)
+        # Occupied voxels only: the reactive force never asks whether a cell is free or unknown.
+        self.replica = MapReplica(resolution_m, None, track_states=False)
         self.planner = LocalPlanner(params)
         self.pose: Pose | None = None
         self.path_key: tuple[int, int] | None = None
@@ -92,8 +96,14 @@ def run(ctx: ServiceContext) -> None:
     threading.Thread(target=sync_replica, args=(ctx, node.replica), name="map-sync",
                      daemon=True).start()
     loop = RateLoop(ctx.clock, params.rate_hz)
+    last_pub: float | None = None
     while loop.wait(ctx.stop):
         now = ctx.clock.now()
+        if last_pub is not None and now - last_pub > LATE_PERIODS / params.rate_hz:
+            # The onboard flies the last path it got; a late one means it flew blind meanwhile.
+            log.warning("path/local %.2f s after the previous one (period %.2f s)",
+                        now - last_pub, 1.0 / params.rate_hz)
+        last_pub = now
         try:
             msg = node.step(now)
         except Exception:  # a bug in the deformation must not stop the heartbeat

@@ -123,6 +123,10 @@ class Params(BaseModel):
                                          "for this long in flight -> hold (s; 0 = off)")
     ground_land_timeout_s: float = Field(15.0, ge=0.0, description="no ground traffic for this "
                                          "long in flight -> land (s; 0 = off)")
+    path_timeout_s: float = Field(1.0, ge=0.0, description="in FLIGHT, no path/local for "
+                                  "this long -> drop the waypoints and hover until a fresh "
+                                  "path (s, wall clock; 0 = off); the local planner "
+                                  "republishes at >= 2 Hz")
     geofence_enabled: bool = Field(True, description="reject waypoints and hold outside the box")
     geofence_min_m: tuple[float, float, float] = Field(
         (-50.0, -50.0, -0.5), description="geofence box lower corner (m, ENU world)"

@@ -109,6 +109,7 @@ class _Inbox:
         self.path: PathIn | None = None
         self.commands: list[CommandIn] = []
         self.last_ground_s: float | None = None
+        self.last_path_s: float | None = None
         self.collision: str | None = None
         self.explore_done = False
         self.explore_goal_id: int | None = None
@@ -205,7 +206,7 @@ class Onboard:
                       msg.seq)
         with self.inbox.lock:
             self.inbox.path = path
-            self.inbox.last_ground_s = time.monotonic()
+            self.inbox.last_ground_s = self.inbox.last_path_s = time.monotonic()
 
     def on_cmd(self, msg: MissionCmd) -> None:
         log.info("mission command %s%s", msg.command,
@@ -232,7 +233,8 @@ class Onboard:
             fresh = None if ib.pose_used or ib.pose is None else ib.pose.received_s
             ib.pose_used = True
             inputs = Inputs(pose=ib.pose, path=ib.path, commands=tuple(ib.commands),
-                            last_ground_s=ib.last_ground_s, collision=ib.collision,
+                            last_ground_s=ib.last_ground_s, last_path_s=ib.last_path_s,
+                            collision=ib.collision,
                             explore_done=ib.explore_done, explore_goal_id=ib.explore_goal_id,
                             autopilot=autopilot)
             ib.path = None

@@ -150,6 +150,8 @@ def up(
     console.print_json(json.dumps({k: res.summary[k] for k in (
         "coverage", "flight_time_s", "path_length_m", "collisions", "wall_time_s")
         if k in res.summary}))
+    if res.outcome == "collision":
+        raise typer.Exit(1)
 
 
 def demo(

@@ -33,9 +33,10 @@ def scene_of(profile: Profile) -> Any:
     from services.world.core.scene import load_scene
 
     wp: Any = profile.params_for("world")
-    name = getattr(wp, "scene", None) or "forest-default"
-    seed = getattr(wp, "seed", None)
-    return load_scene(name, seed=profile.seed if seed is None else seed)
+    # Exactly what the world loads: ``seed`` is its sensor-noise seed, the scene's own seed
+    # applies unless ``scene_seed`` overrides it.
+    return load_scene(getattr(wp, "scene", None) or "forest-default",
+                      getattr(wp, "scene_seed", None))
 
 
 def ground_truth_coverage(profile: Profile, snap: MapSnapshot | None

@@ -51,11 +51,15 @@ def run_mission(
     ui: MissionUI | None = None,
     max_wall_s: float = 600.0,
     until: str = "landed",
+    hold_limit_s: float = 30.0,
 ) -> MissionResult:
     """Start ``sup``'s services, fly the mission and write ``run_dir``.
 
     ``until``: ``landed`` ends when the vehicle has flown and landed (mission complete or a
-    failsafe landing); ``forever`` runs until Ctrl-C/SIGTERM or ``max_wall_s``.
+    failsafe landing), and also, after commanding a land, on a collision (outcome
+    ``"collision"``) or a failsafe hold lasting over ``hold_limit_s`` of wall time (holds that
+    only an operator's ``start`` clears); ``forever`` runs until Ctrl-C/SIGTERM or
+    ``max_wall_s``.
     """
     ui = ui or NullUI()
     rec = Recorder(sup.profile.pose_topic, run_dir)
@@ -71,25 +75,35 @@ def run_mission(
                        for c in sup.children.values() if not c.alive]
             raise SupervisorError(f"services not alive after {sup.start_timeout_s:.0f} s: "
                                   + ", ".join(missing))
-        if sup.drive_mission and not sup.start_mission(timeout_s=min(120.0, max_wall_s)):
+        if sup.drive_mission and not sup.start_mission(timeout_s=min(120.0, max_wall_s)) \
+                and not sup.mission.collision:
             raise SupervisorError(f"take-off did not reach HOVER (onboard state: "
                                   f"{sup.mission.last_state or 'none'})")
         while not sup.stop.is_set():
             sup.poll()
             ui.update(sup, rec)
-            if until == "landed" and sup.mission_started and sup.mission.over:
-                outcome = "complete" if sup.mission.complete else (
-                    f"landed early ({sup.mission.failsafe or 'not done'})")
+            m = sup.mission
+            if until == "landed" and sup.mission_started and m.over:
+                outcome = "complete" if m.complete else (
+                    f"landed early ({m.failsafe or 'not done'})")
+                break
+            if until == "landed" and m.collision:
+                # The onboard holds after a contact until an operator says `start`; an
+                # unattended mission has no operator, so it ends here, on the ground.
+                outcome = "collision"
+                log.warning("collision with %s: landing and ending the mission", m.collision)
+                _land(sup)
+                break
+            if until == "landed" and m.held_for(time.monotonic()) > hold_limit_s:
+                outcome = f"failsafe hold for over {hold_limit_s:.0f} s ({m.hold_reason})"
+                log.warning("%s: landing and ending the mission", outcome)
+                _land(sup)
                 break
             if time.monotonic() - t0 > max_wall_s:
                 outcome = f"wall-time limit {max_wall_s:.0f} s reached"
                 log.warning(outcome)
                 if sup.mission_started:
-                    sup.send("land")
-                    deadline = time.monotonic() + 30
-                    while not sup.mission.over and time.monotonic() < deadline:
-                        sup.poll()
-                        time.sleep(0.2)
+                    _land(sup)
                 break
             time.sleep(0.2)
         ui.update(sup, rec)
@@ -106,3 +120,15 @@ def run_mission(
         ui.close()
         sup.shutdown()
     return MissionResult(outcome, summary, Path(run_dir), snap)
+
+
+def _land(sup: Supervisor, timeout_s: float = 30.0) -> bool:
+    """Command a land and wait (bounded) until the onboard reports the vehicle on the ground."""
+    sup.send("land")
+    deadline = time.monotonic() + timeout_s
+    while not sup.mission.over and time.monotonic() < deadline:
+        sup.poll()
+        time.sleep(0.2)
+    if not sup.mission.over:
+        log.warning("no landing reported within %.0f s of the land command", timeout_s)
+    return sup.mission.over

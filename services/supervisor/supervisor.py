@@ -24,7 +24,7 @@ from common.bus import Bus, Router
 from common.codec import decode
 from common.config import Profile, ZenohConfig, load_profile
 from common.errors import DecodeError, SupervisorError
-from common.messages import ExploreStatus, MissionCmd, OnboardState
+from common.messages import Event, ExploreStatus, MissionCmd, OnboardState
 from services.supervisor.core.policy import Backoff, MissionTracker, RateMeter
 
 log = logging.getLogger(__name__)
@@ -194,7 +194,13 @@ class Supervisor:
         if topic == "onboard/state":
             try:
                 st = decode(payload, OnboardState)
-                self.mission.on_state(st.state, st.reason)
+                self.mission.on_state(st.state, st.reason, now)
+            except DecodeError:
+                pass
+        elif topic == "event/collision":
+            try:
+                ev = decode(payload, Event)
+                self.mission.on_collision(str(ev.data.get("obstacle", ev.detail)))
             except DecodeError:
                 pass
         elif topic == "explore/status":
@@ -261,6 +267,8 @@ class Supervisor:
         while time.monotonic() < deadline and not self.stop.is_set():
             if self.mission.last_state in ("HOVER", "FLIGHT"):
                 break
+            if self.mission.collision:
+                return False  # a contact during take-off: the caller ends the mission
             if self.mission.last_state in ("DISARMED", "LANDED", "") and \
                     time.monotonic() >= next_send:
                 self.send("takeoff", alt)

@@ -42,6 +42,8 @@ class Rig:
         self.pose_t = self.t
         self.last_ground = self.t
         self.keepalive = True  # as if the planner republished path/local every tick
+        self.path_keepalive = True  # ... and path/local itself (False: other traffic only)
+        self.last_path = self.t
         self.explore_done = False
         self.explore_goal: int | None = None
         self.log: list[tuple[float, Commands]] = []
@@ -58,10 +60,12 @@ class Rig:
             self.pose_t = self.t
         if commands or path is not None or self.keepalive:
             self.last_ground = self.t
+        if path is not None or (self.keepalive and self.path_keepalive):
+            self.last_path = self.t
         inp = Inputs(
             pose=self.pose(), path=path,
             commands=tuple(CommandIn(c, altitude_m) for c in commands),
-            last_ground_s=self.last_ground, collision=collision,
+            last_ground_s=self.last_ground, last_path_s=self.last_path, collision=collision,
             explore_done=self.explore_done, explore_goal_id=self.explore_goal,
             autopilot=self.ap,
         )
@@ -488,6 +492,31 @@ def test_autopilot_lost_while_arming() -> None:
 
 
 # ----------------------------------------------------------------------------- paths
+
+
+def test_stale_local_path_stops_the_flight_until_a_fresh_one() -> None:
+    rig = Rig(MachineConfig(path_timeout_s=0.5))
+    _flying(rig)
+    rig.path_keepalive = False  # mission/cmd traffic goes on, path/local stops
+    t0 = rig.last_path
+    rig.run_until(Phase.HOVER, 1.0)
+    assert "local path stale" in rig.state.reason
+    assert rig.log[-1][0] - t0 == pytest.approx(0.5, abs=2 * DT)
+    assert rig.state.waypoints_left == 0
+    p = rig.pos.copy()
+    rig.run_for(3.0)
+    assert rig.state.phase is Phase.HOVER  # no waypoints to resume: it stays put
+    assert np.linalg.norm(rig.pos - p) < 0.6 and np.linalg.norm(rig.vel) < 0.05
+    rig.tick(path=PathIn(np.array([[5.0, 0, 1.5]]), goal_id=1))
+    assert rig.state.phase is Phase.FLIGHT
+
+
+def test_path_timeout_off_keeps_flying_the_last_path() -> None:
+    rig = Rig(MachineConfig(path_timeout_s=0.0))
+    _flying(rig)
+    rig.path_keepalive = False
+    rig.run_for(1.0)
+    assert rig.state.phase is Phase.FLIGHT
 
 
 def test_empty_path_means_hold() -> None:

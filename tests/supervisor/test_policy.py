@@ -52,6 +52,24 @@ def test_mission_tracker_records_failsafe() -> None:
     assert "FAILSAFE_LAND" in t.failsafe
 
 
+def test_mission_tracker_records_collisions_and_hold_time() -> None:
+    t = MissionTracker()
+    t.on_state("FLIGHT", now=10.0)
+    assert not t.collision and t.held_for(11.0) == 0.0
+    t.on_collision("tree-0025/trunk")
+    t.on_collision("tree-0025/trunk")
+    t.on_collision("tree-0003/trunk")
+    assert t.collision == "tree-0025/trunk" and t.collisions == 3
+    t.on_state("FAILSAFE_HOLD", "collision: hold", now=12.0)
+    t.on_state("FAILSAFE_HOLD", "collision: hold", now=12.5)  # the periodic repeat
+    assert t.held_for(20.0) == 8.0 and t.hold_reason == "collision: hold"
+    assert not t.over and not t.complete
+    t.on_state("LANDING", now=21.0)
+    assert t.held_for(30.0) == 0.0
+    t.on_state("LANDED", now=22.0)
+    assert t.over and not t.complete
+
+
 def test_observable_cells_exclude_solid_and_sit_on_grid() -> None:
     def solid(p: np.ndarray) -> np.ndarray:
         return np.hypot(p[:, 0] - 1.0, p[:, 1] - 1.0) < 0.5

@@ -144,3 +144,53 @@ def test_hil_mocap_stops_mid_flight_holds_then_lands(tmp_path: Path) -> None:
     assert "-> FAILSAFE_HOLD: pose stale" in onboard_log, _logs(run)
     assert summary["collisions"] == 0
 
+
+
+def test_demo_writes_the_run_directory(tmp_path: Path) -> None:
+    run = tmp_path / "demo"
+    router = f"tcp/127.0.0.1:{free_port('tcp')}"
+    argv = [sys.executable, "-m", "services.cli", "demo", "--router", router, "--run-dir",
+            str(run), "--max-wall-s", "420", "--log-level", "INFO"]
+    for s in _mavlink_sets("world"):
+        argv += ["--set", s]
+    res = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:] + _logs(run)
+    summary = json.loads((run / "summary.json").read_text())
+    for key in ("coverage", "flight_time_s", "path_length_m", "collisions", "wall_time_s"):
+        assert key in summary
+    assert summary["coverage_source"] == "ground truth"
+    assert summary["coverage"] >= 0.95 and summary["collisions"] == 0, summary
+    _tum(run)
+    assert (run / "coverage.csv").read_text().startswith("stamp_s,coverage")
+    png = (run / "report.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 50_000
+    _octomap_cells(run / "map.bt")
+
+
+def test_demo_ends_on_a_collision_with_its_outcome(tmp_path: Path) -> None:
+    # A board 1.2 m above the start: the take-off itself hits it.  The onboard holds after a
+    # contact until an operator's `start`; the unattended demo must land and end at once
+    # (outcome "collision", non-zero exit, run directory written), not wait for the wall limit.
+    scene = tmp_path / "board.yaml"
+    scene.write_text(
+        "name: board\narea_m: [8.0, 8.0]\nbounds_height_m: 3.0\nstart: [0.0, 0.0]\n"
+        "clear_radius_m: 0.0\nobjects:\n"
+        "  - {name: board, kind: wall, shape: box, position: [0.0, 0.0, 1.2], "
+        "size_m: [2.0, 2.0, 0.1]}\n")
+    run = tmp_path / "demo"
+    router = f"tcp/127.0.0.1:{free_port('tcp')}"
+    argv = [sys.executable, "-m", "services.cli", "demo", "--router", router, "--run-dir",
+            str(run), "--max-wall-s", "400", "--log-level", "INFO",
+            "--set", f"services.world.params.scene={scene}",
+            "--set", "services.explorer.params.world_size_m=[8.0, 8.0]"]
+    for s in _mavlink_sets("world"):
+        argv += ["--set", s]
+    res = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 1, res.stdout[-3000:] + res.stderr[-3000:] + _logs(run)
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["outcome"] == "collision", (summary, _logs(run))
+    assert summary["collisions"] >= 1
+    assert summary["collision_events"][0]["obstacle"] == "board"
+    assert summary["states"][-1] in ("LANDED", "DISARMED"), summary["states"]
+    assert "mission collision" in res.stdout
+    assert (run / "trajectory.tum").exists() and (run / "report.png").exists()

@@ -32,25 +32,44 @@ class MapReplica:
     z_band_m : (2,) tuple, optional
         Only occupied voxels with ``z_lo <= z <= z_hi`` enter the collision index (the planners
         never look at the ground or the crowns far above the band).  None = all.
+    track_states : bool
+        Keep the voxel states (free / unknown / occupied) for :meth:`state`.  A consumer that
+        only needs the occupied voxels (the local planner) passes False and skips the cost.
+
+    Notes
+    -----
+    The first updates after take-off carry the whole newly seen volume (hundreds of thousands
+    of cells each); :meth:`apply` is vectorised so a navigation service keeps up with them
+    instead of falling seconds behind the map (and holding the replica while the robot flies
+    an outdated path).
     """
 
     def __init__(
-        self, resolution_m: float = 0.1, z_band_m: tuple[float, float] | None = None
+        self, resolution_m: float = 0.1, z_band_m: tuple[float, float] | None = None,
+        track_states: bool = True,
     ) -> None:
         self.z_band_m = z_band_m
+        self.track_states = track_states
         self.version = 0
         self.last_seq: int | None = None
         self.lock = threading.RLock()
         self._reset(float(resolution_m))
 
     def _reset(self, resolution_m: float) -> None:
-        from services.mapper.core import OccupancyMap
-
         self.resolution_m = resolution_m
-        self.map = OccupancyMap(resolution=resolution_m)
-        self._occ: dict[int, tuple[float, float, float]] = {}
+        self.map = None
+        if self.track_states:
+            from services.mapper.core import OccupancyMap
+
+            self.map = OccupancyMap(resolution=resolution_m)
+        self._clear_occupied()
         self._index = OccupiedIndex(np.zeros((0, 3)), resolution_m)
         self._dirty = False
+
+    def _clear_occupied(self) -> None:
+        # Occupied voxels of the band: keys sorted ascending, centres in the same order.
+        self._occ_keys = np.zeros(0, dtype=np.int64)
+        self._occ_pts = np.zeros((0, 3), dtype=np.float64)
 
     def _keys(self, centers: np.ndarray) -> np.ndarray:
         k = np.floor(centers / self.resolution_m).astype(np.int64) + _OFF
@@ -62,8 +81,9 @@ class MapReplica:
     ) -> int:
         """Apply changed cells (a ``MapUpdate``); returns how many were applied.
 
-        ``full`` replaces the whole replica.  Raises :class:`MapError` on a resolution mismatch
-        or malformed arrays (the replica is then unchanged).
+        ``full`` replaces the whole replica.  Within one update the last state of a cell wins.
+        Raises :class:`MapError` on a resolution mismatch or malformed arrays (the replica is
+        then unchanged).
         """
         c = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
         s = np.asarray(states, dtype=np.int8).reshape(-1)
@@ -81,21 +101,13 @@ class MapReplica:
             raise MapError("map update centers contain NaN or inf")
         with self.lock:
             if full:
-                self.map.clear()
-                self._occ.clear()
+                if self.map is not None:
+                    self.map.clear()
+                self._clear_occupied()
             if len(c):
-                self.map.set_states(c, s)
-                keys = self._keys(c)
-                if self.z_band_m is not None:
-                    inb = (c[:, 2] >= self.z_band_m[0]) & (c[:, 2] <= self.z_band_m[1])
-                else:
-                    inb = np.ones(len(c), dtype=bool)
-                occ = self._occ
-                for k, row, st, ok in zip(keys.tolist(), c.tolist(), s.tolist(), inb.tolist()):
-                    if st == 1 and ok:
-                        occ[k] = (row[0], row[1], row[2])
-                    else:
-                        occ.pop(k, None)
+                if self.map is not None:
+                    self.map.set_states(c, s)
+                self._merge_occupied(c, s)
             if seq is not None:
                 if self.last_seq is not None and not full and seq != self.last_seq + 1:
                     log.warning("map update seq jumped %s -> %s: cells may be missing",
@@ -104,6 +116,27 @@ class MapReplica:
             self._dirty = True
             self.version += 1
         return len(c)
+
+    def _merge_occupied(self, c: np.ndarray, s: np.ndarray) -> None:
+        """Every cell of the update leaves the occupied set; those now occupied in the band
+        re-enter it (at their latest centre)."""
+        keys = self._keys(c)
+        # np.unique keeps the first occurrence: run it on the reversed update for the last.
+        uk, first_rev = np.unique(keys[::-1], return_index=True)
+        last = len(keys) - 1 - first_rev
+        cl = c[last]
+        occ = s[last] == 1
+        if self.z_band_m is not None:
+            occ &= (cl[:, 2] >= self.z_band_m[0]) & (cl[:, 2] <= self.z_band_m[1])
+        old_k, old_p = self._occ_keys, self._occ_pts
+        if len(old_k):
+            pos = np.minimum(np.searchsorted(uk, old_k), len(uk) - 1)
+            keep = uk[pos] != old_k
+            old_k, old_p = old_k[keep], old_p[keep]
+        new_k = np.concatenate([old_k, uk[occ]])
+        new_p = np.concatenate([old_p, cl[occ]])
+        order = np.argsort(new_k, kind="stable")
+        self._occ_keys, self._occ_pts = new_k[order], new_p[order]
 
     def load_snapshot(
         self, occupied: npt.ArrayLike, free: npt.ArrayLike | None,
@@ -117,7 +150,12 @@ class MapReplica:
         self.apply(cells, states, resolution_m=resolution_m, full=True)
 
     def state(self, points: npt.ArrayLike) -> npt.NDArray[np.int8]:
-        """Voxel states ``(N,)`` int8 at points ``(N, 3)``: -1 free, 0 unknown, 1 occupied."""
+        """Voxel states ``(N,)`` int8 at points ``(N, 3)``: -1 free, 0 unknown, 1 occupied.
+
+        Raises ``ValueError`` on a replica built with ``track_states=False``.
+        """
+        if self.map is None:
+            raise ValueError("this replica keeps occupied voxels only (track_states=False)")
         with self.lock:
             return np.asarray(self.map.state(np.asarray(points, dtype=np.float64).reshape(-1, 3)))
 
@@ -125,11 +163,10 @@ class MapReplica:
         """The collision index of the current occupied voxels (rebuilt when changed)."""
         with self.lock:
             if self._dirty:
-                pts = np.array(list(self._occ.values()), dtype=np.float64).reshape(-1, 3)
-                self._index = OccupiedIndex(pts, self.resolution_m)
+                self._index = OccupiedIndex(self._occ_pts.copy(), self.resolution_m)
                 self._dirty = False
             return self._index
 
     def occupied_count(self) -> int:
         """Occupied voxels in the band."""
-        return len(self._occ)
+        return len(self._occ_keys)

@@ -18,6 +18,10 @@ Failsafes (airborne phases; each one names itself in ``reason``):
   -> FAILSAFE_LAND; a fresh pose again leaves the hold for HOVER.
 - no ground traffic (``path/local`` or ``mission/cmd``) for ``ground_hold_timeout_s`` ->
   FAILSAFE_HOLD, for ``ground_land_timeout_s`` -> FAILSAFE_LAND; traffic again -> HOVER.
+- in FLIGHT, no ``path/local`` for ``path_timeout_s``: the waypoints are dropped and the
+  vehicle hovers (not a failsafe) until a fresh path arrives.  The local path is only valid
+  for the map it was deformed on; flying on along it blind is how a vehicle meets a trunk the
+  planners have already seen.
 - a path with a waypoint outside the geofence is rejected (FLIGHT -> HOVER); the vehicle outside
   the fence -> FAILSAFE_HOLD until a ``start`` (operator) with the vehicle back inside.
 - a collision event -> FAILSAFE_HOLD (or FAILSAFE_LAND, ``collision_action``) until ``start``.
@@ -129,6 +133,7 @@ class Inputs:
     path: PathIn | None = None
     commands: tuple[CommandIn, ...] = ()
     last_ground_s: float | None = None
+    last_path_s: float | None = None
     collision: str | None = None
     explore_done: bool = False
     explore_goal_id: int | None = None
@@ -202,6 +207,7 @@ class MachineConfig:
     pose_land_timeout_s: float = 2.0
     ground_hold_timeout_s: float = 5.0
     ground_land_timeout_s: float = 15.0
+    path_timeout_s: float = 0.0  # 0 = off here; the service's params default to 1 s
     geofence_enabled: bool = True
     geofence_min_m: tuple[float, float, float] = (-50.0, -50.0, -0.5)
     geofence_max_m: tuple[float, float, float] = (50.0, 50.0, 10.0)
@@ -686,6 +692,15 @@ class _Tick:
             self.hover_here("no waypoints: hold")
             return self.on_hover()
         assert self.pose is not None
+        path_age = (None if self.inp.last_path_s is None
+                    else self.now - self.inp.last_path_s)
+        if self.cfg.path_timeout_s and path_age is not None and \
+                path_age > self.cfg.path_timeout_s:
+            self.state = replace(st, waypoints_m=None, waypoint_yaw_rad=None, waypoint_index=0,
+                                 path_complete=False)
+            self.hover_here(f"local path stale: {path_age:.2f} s old "
+                            f"(> {self.cfg.path_timeout_s} s): hover")
+            return self.on_hover()
         pos = np.asarray(self.pose.position_m, dtype=float)
         idx = st.waypoint_index
         n = len(st.waypoints_m)

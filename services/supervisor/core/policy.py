@@ -62,7 +62,11 @@ class MissionTracker:
     """Follows ``onboard/state`` and ``explore/status`` to decide when a mission is over.
 
     The mission is *complete* when the explorer has said done and the vehicle has landed after
-    having flown; it *failed* when the onboard ends in a failsafe landing before that.
+    having flown; it *failed* when the onboard ends in a failsafe landing before that.  A
+    collision (``event/collision``) fails the mission at once: ``collision`` names the first
+    contact and ``collisions`` counts the events; the caller decides how to end the flight.
+    ``hold_since`` is the wall time (caller's clock) the onboard entered FAILSAFE_HOLD, or
+    ``None`` outside a hold.
     """
 
     explore_done: bool = False
@@ -72,13 +76,23 @@ class MissionTracker:
     last_state: str = ""
     coverage: float = 0.0
     states_seen: list[str] = field(default_factory=list)
+    collision: str = ""
+    collisions: int = 0
+    hold_since: float | None = None
+    hold_reason: str = ""
 
     AIRBORNE = ("TAKEOFF", "HOVER", "FLIGHT", "FAILSAFE_HOLD")
     GROUNDED = ("LANDED", "DISARMED")
 
-    def on_state(self, state: str, reason: str = "") -> None:
+    def on_state(self, state: str, reason: str = "", now: float | None = None) -> None:
         if state != self.last_state:
             self.states_seen.append(state)
+        if state == "FAILSAFE_HOLD":
+            if self.last_state != "FAILSAFE_HOLD" or self.hold_since is None:
+                self.hold_since = now
+            self.hold_reason = reason or self.hold_reason
+        else:
+            self.hold_since = None
         self.last_state = state
         if state in self.AIRBORNE:
             self.flew = True
@@ -86,6 +100,15 @@ class MissionTracker:
             self.failsafe = f"{state}: {reason}" if reason else state
         if self.flew and state in self.GROUNDED:
             self.landed_after_flight = True
+
+    def on_collision(self, detail: str) -> None:
+        self.collisions += 1
+        if not self.collision:
+            self.collision = detail or "collision"
+
+    def held_for(self, now: float) -> float:
+        """How long (caller's clock) the onboard has been in FAILSAFE_HOLD; 0 outside a hold."""
+        return 0.0 if self.hold_since is None else max(0.0, now - self.hold_since)
 
     def on_status(self, coverage: float, done: bool) -> None:
         self.coverage = coverage
