@@ -7,7 +7,10 @@ sequence of simulated VLP-16 scans (28,800 rays) along a short path, and Hokuyo 
 (194,580 rays).  Scans come from the world team's Embree LIDAR in the ``forest-1ha`` scene when
 it is importable, otherwise from an analytic forest (``scan_source`` says which).  Times are
 wall clock per scan: each sequence runs ``--repeats`` times into fresh maps on both sides and the
-per-scan minimum is kept (the machine is shared); CPU times are reported too.
+per-scan minimum is kept (the machine is shared); CPU times are reported too.  Our map is built
+as the mapper service builds it (``reserve_mb`` of pre-initialised brick memory, filled in the
+background).  Scans go in back to back on both sides; ``ours_ms_vlp16_paced_10hz`` repeats ours
+at the VLP-16's 10 Hz, as the service sees them.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ from services.mapper.params import Params
 RES = 0.1
 RESERVE_BRICKS = reserve_bricks(Params().reserve_mb)
 RESERVE_MS: list[float] = []
+VLP16_PERIOD_S = 0.1  # 10 Hz
 MAX_RANGE = 30.0
 ALTITUDE_M = 2.0
 
@@ -85,7 +89,7 @@ def _push_no_returns(scans: list, sensor_range: float) -> list:
     return out
 
 
-def _time_ours(scans: list, repeats: int = 1, bbx: tuple | None = None
+def _time_ours(scans: list, repeats: int = 1, bbx: tuple | None = None, period_s: float = 0.0
                ) -> tuple[OccupancyMap, list[float], list[float]]:
     """Insert the scan sequence into a fresh map ``repeats`` times; per-scan minimum times
     (the usual estimate of the intrinsic cost on a machine others load)."""
@@ -105,8 +109,11 @@ def _time_ours(scans: list, repeats: int = 1, bbx: tuple | None = None
         for i, (pts, o) in enumerate(scans):
             t0, c0 = time.perf_counter(), time.process_time()
             m.insert_scan(pts, o, MAX_RANGE)
-            wall[i] = min(wall[i], 1e3 * (time.perf_counter() - t0))
+            dt = time.perf_counter() - t0
+            wall[i] = min(wall[i], 1e3 * dt)
             cpu[i] = min(cpu[i], 1e3 * (time.process_time() - c0))
+            if period_s > 0.0:  # scans at the sensor's rate instead of back to back
+                time.sleep(max(0.0, period_s - dt))
     assert m is not None
     return m, wall, cpu
 
@@ -215,6 +222,9 @@ def main(argv: list[str] | None = None) -> int:
 
     rep = args.repeats
     ours_v, wall_v, cpu_v = _time_ours(vlp, rep)
+    # The same at the sensor's 10 Hz: on this virtual machine a core idle between scans comes
+    # back slower (caches, host scheduling), which back-to-back timing (as for OctoMap) hides.
+    _, wall_paced, _ = _time_ours(vlp, rep, period_s=VLP16_PERIOD_S)
     tree_v, owall_v, ocpu_v = _time_octomap(octomap, vlp, rep)
     n_v, both_v, same_v, exact_v = _agreement(ours_v, tree_v)
     bytes_oct = tree_v.memoryUsage() / max(1, n_v)
@@ -293,6 +303,8 @@ def main(argv: list[str] | None = None) -> int:
         "reserve_mb": Params().reserve_mb,
         "reserve_fill_ms_max": round(max(RESERVE_MS), 1) if RESERVE_MS else 0.0,
         "timing": "wall clock per scan, minimum over repeats, mean over scans",
+        "ours_ms_vlp16_paced_10hz": round(mean(wall_paced), 2),
+        "ours_ms_vlp16_paced_10hz_per_scan": [round(v, 1) for v in wall_paced],
         "resolution_m": RES,
         "max_range_m": MAX_RANGE,
         "load_average_1min": round(os.getloadavg()[0], 2),

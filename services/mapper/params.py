@@ -52,10 +52,12 @@ class Params(BaseModel):
         None, description="insertion bounding box max corner (x, y, z) m, world ENU")
     max_scan_points: int = Field(2_000_000, ge=1, description="larger scans are rejected")
     reserve_mb: float = Field(
-        128.0, ge=0.0, le=2048.0,
+        256.0, ge=0.0, le=2048.0,
         description="map memory (MiB, 4 KiB per 8x8x8 brick) kept initialised ahead of the "
                     "map's growth by a background thread, so that new bricks cost no page "
-                    "faults inside a scan insertion (0: none)")
+                    "faults inside a scan insertion (0: none).  One VLP-16 scan at 30 m into "
+                    "unmapped space touches ~24k bricks (~96 MiB); the default covers two "
+                    "such bursts, so the refill runs between scans, not during them")
 
     @model_validator(mode="after")
     def _order(self) -> Params:

@@ -8,12 +8,24 @@ Storage layout (all plain numpy arrays, owned by the map object):
   to a brick index; ``-1`` marks an empty slot.  Load is kept <= 1/2; the Python side doubles it.
 * Per brick: ``lo[b, 512]`` float32 log-odds (NaN = unknown), ``ver[b, 512]`` int32 version at
   which the cell last changed class, ``bver[b]`` max of those, ``bocc[b]`` occupied cells,
-  ``bknown[b]`` known cells, ``bstamp[b]`` and ``marks[b, 16]`` (bits 0..511 "endpoint of the
-  current scan", 512..1023 "already updated in the current scan"), reset lazily via the stamp.
+  ``bknown[b]`` known cells.
 * ``meta`` int64: [n_bricks, n_known, n_occupied].
 
-Bricks rather than one hash entry per cell because a DDA ray visits ~8 consecutive cells per
-brick: one hash probe per brick instead of per cell is what makes the 20x over OctoMap possible.
+Scan insertion is three passes, none of which touches the map while rays are traced:
+
+1. :func:`trace_scan_dense` marks every endpoint ("occupied") and every cell a ray crosses
+   ("free") as bits in a reusable dense brick-major grid over the scan's brick box, then
+   collects the touched bricks as ``(bkeys, masks)``: per brick 8 uint64 words of occupied bits
+   and 8 of free bits.  Scans whose box is too large (no range limit) use :func:`trace_scan`,
+   the same marks through a scan-local brick hash.  Two threads trace the two half-spaces of
+   the origin (:func:`split_halves`); only the origin's brick slab can appear in both
+   (:func:`merge_slab`).
+2. :func:`alloc_bricks` finds or registers each touched brick in the map's hash.
+3. :func:`apply_masks` updates one cell per marked bit, brick by brick (threads take disjoint
+   bricks).
+
+Bricks rather than one hash entry per cell because a ray visits ~8 consecutive cells per brick,
+and because a brick's 512 cells are one contiguous 2 KiB row that the update streams through.
 
 Kernels that may allocate bricks take a ``start`` index and return the index they stopped at when
 capacity runs short; the caller grows the arrays and calls again (nothing is half-applied).
@@ -595,8 +607,16 @@ def _dense_rays(origin, ends, hit, resolution, resfac, g, dense, touched, box, p
         # still has a whole cell to cross, i.e. >= one resolution of ray length, which no
         # rounding of t or of the float32 length comes near.  So the bulk of the ray runs
         # without them, and the last steps run the exact loop.
+        # the brick index follows the steps: it moves by one brick stride when the stepped
+        # coordinate enters a new brick (its low bits wrap), instead of being recomputed
+        gi = (x >> BSHIFT) * sy + (y >> BSHIFT) * sz + (z >> BSHIFT)
+        wx = 0 if s0 > 0 else BMASK
+        wy = 0 if s1 > 0 else BMASK
+        wz = 0 if s2 > 0 else BMASK
+        dgx = s0 * sy
+        dgy = s1 * sz
+        dgz = s2
         while left > 8:
-            gi = (x >> BSHIFT) * sy + (y >> BSHIFT) * sz + (z >> BSHIFT)
             ugi = np.uint64(gi)
             if ugi >= vol:
                 left = -1
@@ -612,6 +632,8 @@ def _dense_rays(origin, ends, hit, resolution, resfac, g, dense, touched, box, p
                     if cx < 0:
                         left = -1
                         break
+                    if (x & BMASK) == wx:
+                        gi += dgx
                 else:
                     z += s2
                     t2 += e2
@@ -619,6 +641,8 @@ def _dense_rays(origin, ends, hit, resolution, resfac, g, dense, touched, box, p
                     if cz < 0:
                         left = -1
                         break
+                    if (z & BMASK) == wz:
+                        gi += dgz
             else:
                 if t1 < t2:
                     y += s1
@@ -627,6 +651,8 @@ def _dense_rays(origin, ends, hit, resolution, resfac, g, dense, touched, box, p
                     if cy < 0:
                         left = -1
                         break
+                    if (y & BMASK) == wy:
+                        gi += dgy
                 else:
                     z += s2
                     t2 += e2
@@ -634,6 +660,8 @@ def _dense_rays(origin, ends, hit, resolution, resfac, g, dense, touched, box, p
                     if cz < 0:
                         left = -1
                         break
+                    if (z & BMASK) == wz:
+                        gi += dgz
             left -= 1
             guard -= 1
         if left < 0:
@@ -797,44 +825,57 @@ def trace_scan(origin, ends, hit, resolution, resfac, finalize, box, pbox, use_b
 
 
 @njit(cache=True, nogil=True)
-def merge_masks(keys, marks):
-    """OR together the masks of equal brick keys (several :func:`trace_scan` chunks of one
-    scan), then drop every occupied bit from the free masks."""
-    n = keys.shape[0]
-    cap = 16
-    while cap < 4 * n:
-        cap *= 2
-    hk = np.full(cap, -1, dtype=np.int64)
-    hv = np.full(cap, -1, dtype=np.int32)
-    out_k = np.empty(n, dtype=np.int64)
-    out_m = np.zeros((n, 2 * WORDS), dtype=np.uint64)
-    m = 0
+def split_halves(origin, ends, hit, resfac):
+    """Split a scan's rays by the sign of their direction along x or y, whichever balances
+    the two halves' DDA steps (the tracing work) better.
+
+    Returns ``(axis, ends_a, hit_a, ends_b, hit_b)``: half a has ``end[axis] >= origin[axis]``.
+    """
+    n = ends.shape[0]
+    ko = np.empty(3, dtype=np.int64)
+    for d in range(3):
+        ko[d] = _key(origin[d], resfac)
+    steps = np.empty(n, dtype=np.int64)
+    sums = np.zeros(4, dtype=np.int64)  # x >= o, x < o, y >= o, y < o
     for i in range(n):
-        s = _local_slot(hk, keys[i])
-        if hk[s] == -1:
-            hk[s] = keys[i]
-            hv[s] = m
-            out_k[m] = keys[i]
-            m += 1
-        j = hv[s]
-        for w in range(2 * WORDS):
-            out_m[j, w] |= marks[i, w]
-    for j in range(m):
-        for w in range(WORDS):
-            out_m[j, WORDS + w] &= ~out_m[j, w]
-    return out_k[:m], out_m[:m]
+        st = 0
+        for d in range(3):
+            st += abs(_key(ends[i, d], resfac) - ko[d])
+        steps[i] = st
+        sums[0 if ends[i, 0] >= origin[0] else 1] += st
+        sums[2 if ends[i, 1] >= origin[1] else 3] += st
+    axis = 0 if abs(sums[0] - sums[1]) <= abs(sums[2] - sums[3]) else 1
+    na = 0
+    for i in range(n):
+        if ends[i, axis] >= origin[axis]:
+            na += 1
+    ea = np.empty((na, 3), dtype=ends.dtype)
+    ha = np.empty(na, dtype=np.bool_)
+    eb = np.empty((n - na, 3), dtype=ends.dtype)
+    hb = np.empty(n - na, dtype=np.bool_)
+    ia = 0
+    ib = 0
+    for i in range(n):
+        if ends[i, axis] >= origin[axis]:
+            ea[ia] = ends[i]
+            ha[ia] = hit[i]
+            ia += 1
+        else:
+            eb[ib] = ends[i]
+            hb[ib] = hit[i]
+            ib += 1
+    return axis, ea, ha, eb, hb
 
 
 @njit(cache=True, nogil=True)
-def merge_halves(ka, ma, kb, mb, axis, slab):
-    """Join the traces of the two half-spaces of one scan (rays split by the sign of their
-    direction along ``axis``), then drop every occupied bit from the free masks.
+def merge_slab(ka, ma, kb, mb, axis, slab):
+    """Join the traces of the two half-spaces of one scan (see :func:`split_halves`) in place.
 
     Only bricks whose coordinate along ``axis`` equals ``slab`` (the origin's brick) can be in
-    both halves, so only those are matched; everything else is concatenated.
+    both halves: such a brick of half b is OR-ed into half a's row and its own row zeroed
+    (:func:`apply_masks` skips all-zero rows).  Returns how many bricks were joined.
     """
     na = ka.shape[0]
-    nb = kb.shape[0]
     shift = 16 * axis
     cap = 16
     while cap < 4 * (na + 1):
@@ -846,27 +887,17 @@ def merge_halves(ka, ma, kb, mb, axis, slab):
             s = _local_slot(hk, ka[i])
             hk[s] = ka[i]
             hv[s] = i
-    out_k = np.empty(na + nb, dtype=np.int64)
-    out_m = np.empty((na + nb, 2 * WORDS), dtype=np.uint64)
-    out_k[:na] = ka
-    out_m[:na] = ma
-    m = na
-    for i in range(nb):
+    joined = 0
+    for i in range(kb.shape[0]):
         if ((kb[i] >> shift) & 0xFFFF) == slab:
             s = _local_slot(hk, kb[i])
             if hk[s] == kb[i]:
                 j = hv[s]
                 for w in range(2 * WORDS):
-                    out_m[j, w] |= mb[i, w]
-                continue
-        out_k[m] = kb[i]
-        for w in range(2 * WORDS):
-            out_m[m, w] = mb[i, w]
-        m += 1
-    for j in range(m):
-        for w in range(WORDS):
-            out_m[j, WORDS + w] &= ~out_m[j, w]
-    return out_k[:m], out_m[:m]
+                    ma[j, w] |= mb[i, w]
+                    mb[i, w] = 0
+                joined += 1
+    return joined
 
 
 @njit(cache=True)
@@ -917,6 +948,12 @@ def apply_masks(lo, ver, bver, bocc, bknown, bidx, isnew, lmarks, j0, j1, delta_
     n_known = 0
     n_occ = 0
     for j in range(j0, j1):
+        row = np.uint64(j) * np.uint64(2 * WORDS)
+        anyb = np.uint64(0)
+        for w in range(2 * WORDS):
+            anyb |= fmk[row + np.uint64(w)]
+        if anyb == 0:
+            continue  # a brick joined into the other half's trace (merge_slab)
         b = bidx[j]
         base = np.uint64(b) * np.uint64(BCELLS)
         if j + 2 < j1:
@@ -942,6 +979,8 @@ def apply_masks(lo, ver, bver, bocc, bknown, bidx, isnew, lmarks, j0, j1, delta_
             up = half == 0
             for w in range(WORDS):
                 word = fmk[mrow + np.uint64(half * WORDS + w)]
+                if half == 1:
+                    word &= ~fmk[mrow + np.uint64(w)]  # an endpoint is never also cleared
                 wbase = base + np.uint64(w * 64)
                 while word:
                     ci = wbase + np.uint64(trailing_zeros(word))

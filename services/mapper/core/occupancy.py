@@ -32,12 +32,14 @@ Frames and units: every coordinate is world ENU, metres.
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import logging
 import math
 import mmap
 import os
 import threading
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -189,6 +191,10 @@ class OccupancyMap:
         self._reserve = int(reserve_bricks)
         self._ready = 0  # rows [0, _ready) are initialised (NaN log-odds, faulted versions)
         self._filler: threading.Thread | None = None
+        # the filler writes its chunk outside the map lock; allocating paths pause it
+        self._fill_cv = threading.Condition()
+        self._claim: tuple[int, int] | None = None  # rows the filler is writing now
+        self._paused = 0
         self._scratch: list[list[np.ndarray | None]] = [[None, None], [None, None]]
         self._version = 0
         self.scans_inserted = 0
@@ -303,21 +309,59 @@ class OccupancyMap:
                                             daemon=True)
             self._filler.start()
 
+    @contextlib.contextmanager
+    def _quiesced(self) -> Iterator[None]:
+        """Hold the filler off (and wait out its chunk in flight) while bricks are allocated
+        or the pool arrays replaced; the caller holds :attr:`lock`."""
+        with self._fill_cv:
+            self._paused += 1
+            while self._claim is not None:
+                self._fill_cv.wait()
+        try:
+            yield
+        finally:
+            with self._fill_cv:
+                self._paused -= 1
+
     def _fill(self) -> None:
-        # Small chunks under the map lock: a writer or reader waits for one chunk at most
-        # (~1 ms), and the filler never initialises a row that a brick already uses.
+        # Lowest CPU priority: the filler works in the gaps between scans and must not take a
+        # core from the tracing threads (Linux nice applies per thread).
+        with contextlib.suppress(OSError, AttributeError):
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
+        with self.lock:
+            self._prefault_scratch()
         chunk = 256
         while True:
-            with self.lock:
+            # Claim a chunk above every allocated brick, write it without the map lock (so
+            # inserts and queries never wait for it), publish it.  Allocating paths pause the
+            # filler and wait for a claimed chunk, so a row is never written by both.
+            with self._fill_cv:
+                if self._paused:
+                    return  # restarted by _top_up after the allocation
                 nb = int(self._meta[kern.M_NB])
-                target = min(self._lo.shape[0], nb + self._reserve)
+                lo, ver = self._lo, self._ver
+                target = min(lo.shape[0], nb + self._reserve)
                 a = max(self._ready, nb)
                 if a >= target:
                     return
                 b = min(target, a + chunk)
-                self._lo[a:b] = np.nan
-                self._ver[a:b] = 0
+                self._claim = (a, b)
+            lo[a:b] = np.nan
+            ver[a:b] = 0
+            with self._fill_cv:
                 self._ready = b
+                self._claim = None
+                self._fill_cv.notify_all()
+
+    def _prefault_scratch(self, bricks: int = 1 << 16) -> None:
+        # The dense tracing grids (one per tracing thread), written once so their pages are
+        # resident before the first scan (what a VLP-16 half-scan at 30 m needs).
+        for sc in self._scratch:
+            if sc[0] is None:
+                sc[0] = np.zeros((bricks, 2 * kern.WORDS), dtype=np.uint64)
+                sc[1] = np.zeros(bricks, dtype=np.uint8)
+                sc[0].fill(0)
+                sc[1].fill(0)
 
     def wait_reserve(self, timeout_s: float = 10.0) -> bool:
         """Wait until the background filler has initialised the reserve (see
@@ -341,13 +385,15 @@ class OccupancyMap:
         values = np.ascontiguousarray(values, dtype=np.float32)
         self._version += 1
         start = 0
-        while True:
-            start = kern.set_cells(self._hkeys, self._hvals, self._hbits, self._bkeys, self._lo,
-                                self._ver, self._bver, self._bocc, self._bknown, self._meta,
-                                keys, values, self._l_thr, self._version, start)
-            if start >= len(keys):
-                return
-            self._grow(min(len(keys) - start, 1 << 16))
+        with self._quiesced():
+            while True:
+                start = kern.set_cells(self._hkeys, self._hvals, self._hbits, self._bkeys,
+                                       self._lo, self._ver, self._bver, self._bocc,
+                                       self._bknown, self._meta, keys, values, self._l_thr,
+                                       self._version, start)
+                if start >= len(keys):
+                    return
+                self._grow(min(len(keys) - start, 1 << 16))
 
     # ------------------------------------------------------------------ insertion
 
@@ -386,32 +432,48 @@ class OccupancyMap:
         mr = float(max_range) if max_range > 0 else -1.0
         with self.lock:
             ends, hit = kern.prepare_rays(pts32, o32, mr)
-            lkeys, lmarks = self._trace(o32, ends, hit)
+            parts = self._trace(o32, ends, hit)
             self._version += 1
-            bidx = np.empty(len(lkeys), dtype=np.int64)
-            isnew = np.empty(len(lkeys), dtype=np.bool_)
-            start = 0
-            while True:
-                start = kern.alloc_bricks(self._hkeys, self._hvals, self._hbits, self._bkeys,
-                                          self._meta, self._lo.shape[0], lkeys, bidx, isnew,
-                                          start)
-                if start >= len(lkeys):
-                    break
-                self._grow(len(lkeys) - start)
-            isnew &= bidx >= self._ready
-            args = (self._lo, self._ver, self._bver, self._bocc, self._bknown, bidx, isnew,
-                    lmarks)
+            tasks = []
+            with self._quiesced():
+                for lkeys, lmarks in parts:
+                    bidx = np.empty(len(lkeys), dtype=np.int64)
+                    isnew = np.empty(len(lkeys), dtype=np.bool_)
+                    start = 0
+                    while True:
+                        start = kern.alloc_bricks(self._hkeys, self._hvals, self._hbits,
+                                                  self._bkeys, self._meta, self._lo.shape[0],
+                                                  lkeys, bidx, isnew, start)
+                        if start >= len(lkeys):
+                            break
+                        self._grow(len(lkeys) - start)
+                    tasks.append((bidx, isnew, lmarks))
+                for bidx, isnew, _ in tasks:
+                    # after all allocations (a grow may have moved the frontier); rows below
+                    # it were initialised by the filler
+                    isnew &= bidx >= self._ready
             tail = (self._l_hit, self._l_miss, self._l_min, self._l_max, self._l_thr,
                     self._version)
-            cuts = self._cuts(len(lkeys), 2048)
-            if len(cuts) > 2:
-                parts = list(_pool(self.threads).map(
-                    lambda ab: kern.apply_masks(*args, ab[0], ab[1], *tail),
-                    itertools.pairwise(cuts)))
-            else:
-                parts = [kern.apply_masks(*args, 0, len(lkeys), *tail)]
-            self._meta[kern.M_KNOWN] += sum(p[0] for p in parts)
-            self._meta[kern.M_OCC] += sum(p[1] for p in parts)
+            jobs = []
+            for bidx, isnew, lmarks in tasks:
+                cuts = (self._cuts(len(bidx), 2048) if len(tasks) == 1 else [0, len(bidx)])
+                jobs += [(bidx, isnew, lmarks, a, b) for a, b in itertools.pairwise(cuts)]
+
+            def apply(job: tuple) -> tuple[int, int]:
+                bidx, isnew, lmarks, a, b = job
+                return kern.apply_masks(self._lo, self._ver, self._bver, self._bocc,
+                                        self._bknown, bidx, isnew, lmarks, a, b, *tail)
+
+            # the halves' bricks are disjoint (merge_slab), so they apply in parallel: the
+            # first job on this thread, the others on workers (all finished before leaving)
+            futs = [_pool(self.threads).submit(apply, j) for j in jobs[1:]]
+            try:
+                res = [apply(j) for j in jobs[:1]]
+            finally:
+                rest = [f.result() for f in futs]
+            res += rest
+            self._meta[kern.M_KNOWN] += sum(r[0] for r in res)
+            self._meta[kern.M_OCC] += sum(r[1] for r in res)
             self.scans_inserted += 1
         self._top_up()
 
@@ -420,26 +482,30 @@ class OccupancyMap:
         return [round(i * n / k) for i in range(k + 1)]
 
     def _trace(self, o32: np.ndarray, ends: np.ndarray,
-               hit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Traced per-brick masks of a scan, on two threads when there are enough rays.
+               hit: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Traced per-brick masks of a scan, on two threads when there are enough rays: a
+        list of disjoint ``(bkeys, masks)`` parts.
 
-        The rays are split by the sign of their x (or y) direction: each half stays in its
-        half-space of the origin, so the two traces share only the bricks of the origin's slab
-        and joining them is cheap (splitting by index would make both traces cover the same
-        bricks near the sensor, and the join a full hash merge).
+        The rays are split by the sign of their x or y direction (the axis that balances the
+        halves' DDA steps): each half stays in its half-space of the origin, so the two traces
+        share only the bricks of the origin's slab and joining them is cheap (splitting by
+        index would make both traces cover the same bricks near the sensor, and the join a
+        full hash merge).
         """
         n = len(ends)
         if self.threads < 2 or n < 2 * 8192:
-            return self._trace_part(0, o32, ends, hit, True)
-        pos = [ends[:, a] >= o32[a] for a in (0, 1)]
-        counts = [int(np.count_nonzero(p)) for p in pos]
-        axis = 0 if abs(2 * counts[0] - n) <= abs(2 * counts[1] - n) else 1
-        sel = pos[axis]
-        halves = ((ends[sel], hit[sel]), (ends[~sel], hit[~sel]))
-        (ka, ma), (kb, mb) = _pool(self.threads).map(
-            lambda k: self._trace_part(k, o32, halves[k][0], halves[k][1], False), (0, 1))
+            return [self._trace_part(0, o32, ends, hit, True)]
+        axis, ea, ha, eb, hb = kern.split_halves(o32, ends, hit, self._resfac)
+        # half b on a worker, half a on this thread: one wake-up per scan instead of two, and
+        # this thread does not sleep while there is tracing to do
+        fut = _pool(self.threads).submit(self._trace_part, 1, o32, eb, hb, False)
+        try:
+            ka, ma = self._trace_part(0, o32, ea, ha, False)
+        finally:
+            kb, mb = fut.result()
         slab = (math.floor(self._resfac * float(o32[axis])) + kern.KEY_OFFSET) >> kern.BSHIFT
-        return kern.merge_halves(ka, ma, kb, mb, axis, slab)
+        kern.merge_slab(ka, ma, kb, mb, axis, slab)
+        return [(ka, ma), (kb, mb)]
 
     def _trace_part(self, k: int, o32: np.ndarray, ends: np.ndarray, hit: np.ndarray,
                     finalize: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -652,7 +718,8 @@ class OccupancyMap:
         with self.lock:
             self._version += 1
             v = self._version
-            self._alloc(_INIT_BRICKS, _INIT_HBITS)
+            with self._quiesced():
+                self._alloc(_INIT_BRICKS, _INIT_HBITS)
             self._version = v
         self._top_up()
 
@@ -709,6 +776,12 @@ def warmup() -> None:
     pts = d * rng.uniform(0.5, 4.0, (len(d), 1))
     pts[:10] *= 20.0  # a few no-returns
     m.insert_scan(pts, np.zeros(3), max_range=30.0)
+    # the hashed tracing path (scans whose brick box is too large for the dense grid)
+    p32 = pts[:100].astype(np.float32)
+    o32 = np.zeros(3, dtype=np.float32)
+    ends, hit = kern.prepare_rays(p32, o32, 30.0)
+    kern.trace_scan(o32, ends, hit, m.resolution, m._resfac, True, m._box_keys, m._box_pts,
+                    m._use_box)
     few = pts[:3]
     m.state(few)
     m.changes_since(0)
