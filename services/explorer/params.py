@@ -111,6 +111,33 @@ class Params(BaseModel):
     decide_period_s: float = Field(
         0.2, gt=0.0, description="period of the explorer's decision loop (s)"
     )
+    done_confirm_decisions: int = Field(
+        5, ge=1,
+        description="'no candidate left' ends the exploration only after this many consecutive "
+        "decisions found no candidate (decisions; 1 with done_confirm_s=0 = the paper's "
+        "immediate rule)",
+    )
+    done_confirm_s: float = Field(
+        2.0, ge=0.0,
+        description="... and only after it has held this long (s, session clock), on a map "
+        "replica that holds a full map, at least one scan and no missed update",
+    )
+    done_untrusted_give_up_s: float = Field(
+        30.0, ge=0.0,
+        description="a replica still not trusted after 'no candidate' held this long (s, "
+        "session clock; the mapper never answers a snapshot request, say) is taken as it is, "
+        "so that the mission ends",
+    )
+    map_resync_timeout_s: float = Field(
+        5.0, gt=0.0,
+        description="deadline of a map snapshot request (s, wall clock): at start-up, and "
+        "to repair a replica that missed updates (a whole map with free cells is tens of MB)",
+    )
+    map_resync_period_s: float = Field(
+        5.0, gt=0.0,
+        description="at most one snapshot request this often while the replica missed "
+        "updates, or has no full map and no candidate is left (s, session clock)",
+    )
 
     @model_validator(mode="after")
     def _check(self) -> Params:

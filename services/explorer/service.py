@@ -6,6 +6,12 @@ Consumes ``map/update`` (kept in a :class:`MapReplica`, synced at start-up from 
 ``GOAL_REPEAT_S`` for late joiners) and ``explore/status``.  When no candidate is left it sends
 the home goal (the start, ``kind="home"``) and a final status with ``done=True``; the onboard
 lands by itself when the mission completes.
+
+"No candidate left" only ends the mission once it has held for ``done_confirm_decisions``
+decisions and ``done_confirm_s`` on a replica the :class:`MapFeed` trusts (a full dump or a
+snapshot in, at least one scan, no ``seq`` gap since).  A replica that missed an update is
+repaired from a ``map`` snapshot (at most every ``map_resync_period_s``; also when no full dump
+arrived and the exploration could end); see :mod:`services.explorer.core.completion`.
 """
 
 from __future__ import annotations
@@ -17,18 +23,21 @@ import threading
 import numpy as np
 
 from common.clock import RateLoop
-from common.errors import FlexhilError, MapError
-from common.messages import ExploreStatus, Goal, MapUpdate, Pose, Unreachable
+from common.errors import BusTimeout, FlexhilError, MapError
+from common.messages import ExploreStatus, Goal, MapSnapshot, MapUpdate, Pose, Unreachable
 from common.runtime import ServiceContext
+from services.explorer.core.completion import DoneConfirmation, MapFeed
 from services.explorer.core.explorer import Decision, Explorer
 from services.explorer.params import Params
 from services.global_planner.core.replica import MapReplica
-from services.global_planner.shell import sync_replica
 
 log = logging.getLogger(__name__)
 
 #: The current goal is re-published this often so that a planner started later gets it (s).
 GOAL_REPEAT_S = 2.0
+#: Updates held back while a snapshot is being fetched; beyond, the oldest are lost (and the
+#: replica counts as behind again).
+MAX_HELD_UPDATES = 64
 
 
 class ExplorerNode:
@@ -43,13 +52,66 @@ class ExplorerNode:
         self.explorer: Explorer | None = None
         self.errors = 0
         self.lock = threading.Lock()
+        self.feed = MapFeed()
+        self._resyncing = False
+        self._held: list[MapUpdate] = []
+        self._held_lost = False
 
     def on_map(self, msg: MapUpdate) -> None:
+        with self.lock:
+            if self._resyncing:
+                # Applied after the snapshot, if newer: applying them now would be wiped.
+                if len(self._held) >= MAX_HELD_UPDATES:
+                    self._held.pop(0)
+                    self._held_lost = True
+                self._held.append(msg)
+                return
+            self._apply(msg)
+
+    def _apply(self, msg: MapUpdate) -> None:
+        if not self.feed.accept(msg.seq, msg.full, msg.scans_inserted):
+            return  # already in the loaded snapshot
         try:
             self.replica.apply(msg.centers, msg.states, msg.resolution_m, msg.full, msg.seq)
         except MapError as exc:
             self.errors += 1
+            self.feed.behind = True  # its cells are missing from the replica
             log.warning("map update %s rejected: %s", msg.seq, exc)
+
+    def begin_resync(self) -> None:
+        """Hold ``map/update`` messages back until :meth:`end_resync`."""
+        with self.lock:
+            self._resyncing = True
+
+    def end_resync(self, snap: MapSnapshot | None) -> bool:
+        """Load ``snap`` (None: the request failed), then apply the held updates newer than it.
+
+        Returns whether a snapshot was loaded.
+        """
+        loaded = False
+        with self.lock:
+            if snap is not None and snap.free is None:
+                # Loading it would turn every free cell unknown: keep the replica as it is.
+                log.warning("map snapshot seq %d carries no free cells: not loaded (the mapper's "
+                            "snapshot_include_free is off)", snap.seq)
+            elif snap is not None:
+                try:
+                    self.replica.load_snapshot(snap.occupied, snap.free, snap.resolution_m)
+                except MapError as exc:
+                    self.errors += 1
+                    log.warning("map snapshot rejected: %s", exc)
+                else:
+                    self.feed.on_snapshot(snap.seq, snap.scans_inserted)
+                    self.replica.last_seq = snap.seq  # its own gap warning counts from here
+                    loaded = True
+            held, self._held = sorted(self._held, key=lambda m: m.seq), []
+            lost, self._held_lost = self._held_lost, False
+            self._resyncing = False
+            for msg in held:
+                self._apply(msg)
+            if lost:
+                self.feed.behind = True
+        return loaded
 
     def on_pose(self, msg: Pose) -> None:
         if not msg.tracking_valid:
@@ -69,7 +131,11 @@ class ExplorerNode:
             return None  # no pose or no map yet: nothing to decide on
         pos = np.asarray(pose.position, dtype=np.float64)
         if self.explorer is None:
-            self.explorer = Explorer(self.p, self._start(pos), voxel_m=self.replica.resolution_m)
+            self.explorer = Explorer(
+                self.p, self._start(pos), voxel_m=self.replica.resolution_m,
+                confirm=DoneConfirmation(self.p.done_confirm_decisions, self.p.done_confirm_s,
+                                         self.p.done_untrusted_give_up_s),
+            )
             log.info("exploration box x [%.1f, %.1f] y [%.1f, %.1f], strategy %s",
                      self.explorer.box_lo[0], self.explorer.box_hi[0], self.explorer.box_lo[1],
                      self.explorer.box_hi[1], self.p.strategy)
@@ -84,7 +150,8 @@ class ExplorerNode:
             d = self.explorer.unreachable(u.goal_id, now_s, index)
             if d.new_goal:
                 dec = d
-        step = self.explorer.step(pos, now_s, self.replica.state, index)
+        trusted, _ = self.feed.trusted()
+        step = self.explorer.step(pos, now_s, self.replica.state, index, map_trusted=trusted)
         return step if dec is None or step.new_goal else dec
 
     def _start(self, pos: np.ndarray) -> np.ndarray:
@@ -97,6 +164,25 @@ class ExplorerNode:
         return s
 
 
+def resync(ctx: ServiceContext, node: ExplorerNode, timeout_s: float) -> bool:
+    """Replace the replica with the mapper's current map (a ``get`` on ``map``, with deadline).
+
+    Returns whether a snapshot was loaded; ``map/update`` messages fill in the rest either way.
+    """
+    node.begin_resync()
+    snap: MapSnapshot | None = None
+    try:
+        snap = ctx.bus.get("map", MapSnapshot, timeout_s=timeout_s)
+    except BusTimeout as exc:
+        log.info("no map snapshot (%s)", exc)
+    finally:
+        loaded = node.end_resync(snap)
+    if loaded and snap is not None:
+        log.info("synced map snapshot seq %d: %d occupied cells, %d scans", snap.seq,
+                 len(snap.occupied), snap.scans_inserted)
+    return loaded
+
+
 def run(ctx: ServiceContext) -> None:
     """Service body: returns when ``ctx.stop`` is set."""
     params: Params = ctx.params  # type: ignore[assignment]
@@ -105,15 +191,31 @@ def run(ctx: ServiceContext) -> None:
     bus.subscribe("map/update", node.on_map, MapUpdate)
     bus.subscribe(ctx.profile.pose_topic, node.on_pose, Pose)
     bus.subscribe("explore/unreachable", node.on_unreachable, Unreachable)
-    sync_replica(ctx, node.replica)
+    resync(ctx, node, params.map_resync_timeout_s)
     goal_pub = bus.publisher("explore/goal")
     status_pub = bus.publisher("explore/status")
     loop = RateLoop(ctx.clock, 1.0 / params.decide_period_s)
     last_goal: Goal | None = None
     last_repeat = last_status = -1e18
     done_sent = False
+    last_resync = -1e18
+    was_confirming = False
+    untrusted_logged = ""
     while loop.wait(ctx.stop):
         now = ctx.clock.now()
+        ex = node.explorer
+        confirming = ex is not None and ex.confirming
+        if confirming:
+            ok, why = node.feed.trusted()
+            if not ok and why != untrusted_logged:
+                log.info("no candidate left, but the map is not trusted: %s", why)
+            untrusted_logged = "" if ok else why
+        # A replica that missed updates never gets those cells again (updates carry changes
+        # only): only a snapshot repairs it.  Without a full dump yet, ask only when it matters.
+        if (node.feed.behind or (confirming and node.feed.needs_resync)) and \
+                now - last_resync >= params.map_resync_period_s:
+            last_resync = now
+            resync(ctx, node, params.map_resync_timeout_s)
         try:
             dec = node.decide(now)
         except FlexhilError as exc:
@@ -122,6 +224,10 @@ def run(ctx: ServiceContext) -> None:
             continue
         if dec is None:
             continue
+        ex = node.explorer
+        if ex is not None and ex.confirming and not was_confirming:
+            log.info("%s", dec.reason)
+        was_confirming = ex is not None and ex.confirming
         if dec.new_goal and dec.goal is not None:
             last_goal = Goal(stamp=now, goal_id=dec.goal_id, position=tuple(dec.goal),
                              kind="home" if dec.kind == "home" else "explore")

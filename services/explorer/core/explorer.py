@@ -17,6 +17,10 @@ Paper strategy (``strategy="paper"``, the baseline):
   obstacle, or not reached within ``goal_timeout_s``; finished goals are blacklisted
   (``blacklist_radius_m``) so that a frontier that cannot be observed is not offered forever.
 * No candidate left: the mission is done and the goal becomes the start (``kind="home"``).
+  With a :class:`~services.explorer.core.completion.DoneConfirmation` (``confirm``, what the
+  service uses) "no candidate" must hold for a window of decisions and session time on a map
+  the caller trusts (``step(map_trusted=...)``) before it counts: a replica that is still being
+  filled says nothing about the forest.  Without one the rule is the paper's, immediate.
 
 Information-gain strategy (``strategy="gain"``): next-best-view over the same frontier
 candidates, for the sensor actually flown, scored by *information gain over path cost*.  Each
@@ -47,6 +51,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
+from services.explorer.core.completion import DoneConfirmation
 from services.explorer.params import Params
 from services.global_planner.core.collision import OccupiedIndex
 
@@ -96,6 +101,8 @@ class Explorer:
     start : (3,) array_like
         Start position (m, ENU); the exploration box is centred on it (unless
         ``params.world_center_m``) and it is the home goal at the end.
+    confirm : DoneConfirmation, optional
+        Debounce of "no candidate left" (see the module notes); None = end at once.
     """
 
     params: Params
@@ -111,6 +118,8 @@ class Explorer:
     _origin: FloatArray | None = None
     _ranked: FloatArray | None = None
     voxel_m: float = 0.1
+    confirm: DoneConfirmation | None = None
+    confirming: bool = False
 
     def __post_init__(self) -> None:
         p = self.params
@@ -335,7 +344,8 @@ class Explorer:
         return views[good][order]
 
     def step(
-        self, position: npt.ArrayLike, now_s: float, state_fn: StateFn, index: OccupiedIndex
+        self, position: npt.ArrayLike, now_s: float, state_fn: StateFn, index: OccupiedIndex,
+        map_trusted: bool = True,
     ) -> Decision:
         """One decision: keep the current goal or choose the next one.
 
@@ -349,6 +359,9 @@ class Explorer:
             ``(N, 3) -> (N,) int8`` map states.
         index : OccupiedIndex
             Occupied voxels of the same map.
+        map_trusted : bool
+            Whether the map is complete enough for "no candidate" to end the exploration
+            (only used with ``confirm``).
         """
         pos = np.asarray(position, dtype=np.float64).reshape(3)
         p = self.params
@@ -360,6 +373,9 @@ class Explorer:
             reason = "first goal"
         elif self.force_new:
             reason = "previous goal unreachable"
+        elif self.confirming:
+            # The current goal is finished already; search again every decision.
+            reason = "no candidate before"
         else:
             g = self.goal
             if np.linalg.norm(pos - g.position) < p.goal_tolerance_m:
@@ -373,7 +389,8 @@ class Explorer:
                 reason = self._reselect(pos, g, state_fn, index)
         if not reason:
             return self._decision(False, "")
-        if self.goal is not None and not self.force_new and reason != "better":
+        if (self.goal is not None and not self.force_new and not self.confirming
+                and reason != "better"):
             self.blacklist.append(self.goal.position.copy())
             self.finished += 1
         self.force_new = False
@@ -384,7 +401,18 @@ class Explorer:
         if not len(cands) and self.goal is None and self._map_empty_here(pos, state_fn):
             # No map around the robot yet (the mapper has not spoken): that is not the end of
             # the exploration, just too early to choose.
+            if self.confirm is not None:
+                self.confirm.reset()
             return self._decision(False, "waiting for the map")
+        if self.confirm is not None:
+            if len(cands):
+                self.confirm.reset()
+            elif not self.confirm.no_candidate(now_s, map_trusted):
+                self.confirming = True
+                self.kept = []
+                why = self.confirm.progress(now_s, map_trusted)
+                return self._decision(False, f"{reason}; no candidate yet ({why})")
+        self.confirming = False
         self.kept = list(cands)
         return self._next_from_kept(now_s, reason)
 
