@@ -832,18 +832,14 @@ def split_halves(origin, ends, hit, resfac):
     Returns ``(axis, ends_a, hit_a, ends_b, hit_b)``: half a has ``end[axis] >= origin[axis]``.
     """
     n = ends.shape[0]
-    ko = np.empty(3, dtype=np.int64)
-    for d in range(3):
-        ko[d] = _key(origin[d], resfac)
-    steps = np.empty(n, dtype=np.int64)
-    sums = np.zeros(4, dtype=np.int64)  # x >= o, x < o, y >= o, y < o
+    # the DDA's step count is the key distance, ~ the L1 length (exact enough to balance)
+    sums = np.zeros(4, dtype=np.float64)  # x >= o, x < o, y >= o, y < o
     for i in range(n):
-        st = 0
-        for d in range(3):
-            st += abs(_key(ends[i, d], resfac) - ko[d])
-        steps[i] = st
-        sums[0 if ends[i, 0] >= origin[0] else 1] += st
-        sums[2 if ends[i, 1] >= origin[1] else 3] += st
+        dx = ends[i, 0] - origin[0]
+        dy = ends[i, 1] - origin[1]
+        st = abs(dx) + abs(dy) + abs(ends[i, 2] - origin[2])
+        sums[0 if dx >= 0 else 1] += st
+        sums[2 if dy >= 0 else 3] += st
     axis = 0 if abs(sums[0] - sums[1]) <= abs(sums[2] - sums[3]) else 1
     na = 0
     for i in range(n):
@@ -857,11 +853,13 @@ def split_halves(origin, ends, hit, resfac):
     ib = 0
     for i in range(n):
         if ends[i, axis] >= origin[axis]:
-            ea[ia] = ends[i]
+            for d in range(3):
+                ea[ia, d] = ends[i, d]
             ha[ia] = hit[i]
             ia += 1
         else:
-            eb[ib] = ends[i]
+            for d in range(3):
+                eb[ib, d] = ends[i, d]
             hb[ib] = hit[i]
             ib += 1
     return axis, ea, ha, eb, hb
