@@ -603,12 +603,8 @@ def _dense_rays(origin, ends, hit, resolution, resfac, g, dense, touched, box, p
         # the end cell after exactly ``left`` steps (and never once an axis overshoots): the
         # end test is a countdown, the coordinates are compared once.
         left = abs(ex - x) + abs(ey - y) + abs(ez - z)
-        # Far from the end cell neither exit test can fire: with >= 4 steps left some axis
-        # still has a whole cell to cross, i.e. >= one resolution of ray length, which no
-        # rounding of t or of the float32 length comes near.  So the bulk of the ray runs
-        # without them, and the last steps run the exact loop.
-        # the brick index follows the steps: it moves by one brick stride when the stepped
-        # coordinate enters a new brick (its low bits wrap), instead of being recomputed
+        # The brick index follows the steps: it moves by one brick stride when the stepped
+        # coordinate enters a new brick (its low bits wrap), instead of being recomputed.
         gi = (x >> BSHIFT) * sy + (y >> BSHIFT) * sz + (z >> BSHIFT)
         wx = 0 if s0 > 0 else BMASK
         wy = 0 if s1 > 0 else BMASK
@@ -616,6 +612,11 @@ def _dense_rays(origin, ends, hit, resolution, resfac, g, dense, touched, box, p
         dgx = s0 * sy
         dgy = s1 * sz
         dgz = s2
+        # Far from the end cell neither exit test can fire: with >= 4 steps left some axis
+        # still has a whole cell to cross, i.e. >= one resolution of ray length, which no
+        # rounding of t or of the float32 length comes near.  So the bulk of the ray runs
+        # without them (8 steps of margin), and the last steps run the exact loop below.  The
+        # two loops repeat the step code on purpose: this is the hottest loop of the mapper.
         while left > 8:
             ugi = np.uint64(gi)
             if ugi >= vol:
