@@ -296,6 +296,31 @@ def _ray_setup(ends, i, ox, oy, oz, kox, koy, koz, resolution, resfac, halfres):
             guard)
 
 
+@njit(cache=True, inline="always")
+def _local_brick(bkey, kx, ky, kz, grid, g, lkeys, lh_keys, lh_vals, nl):
+    """Scan-local index of the brick of key ``(kx, ky, kz)``, added when new: through the dense
+    brick grid where it covers the brick, else through the local hash.  Returns ``(lid, nl)``."""
+    gx = (kx >> BSHIFT) - g[0]
+    gy = (ky >> BSHIFT) - g[1]
+    gz = (kz >> BSHIFT) - g[2]
+    if 0 <= gx < g[3] and 0 <= gy < g[4] and 0 <= gz < g[5]:
+        gi = (gx * g[4] + gy) * g[5] + gz
+        lid = grid[gi]
+        if lid < 0:
+            lid = nl
+            grid[gi] = nl
+            lkeys[nl] = bkey
+            nl += 1
+        return lid, nl
+    s = _local_slot(lh_keys, bkey)
+    if lh_keys[s] == -1:
+        lh_keys[s] = bkey
+        lh_vals[s] = nl
+        lkeys[nl] = bkey
+        nl += 1
+    return lh_vals[s], nl
+
+
 @njit(cache=True, nogil=True)
 def _trace_inner(origin, ends, hit, resolution, resfac, lkeys, lmarks, lh_keys, lh_vals, st,
                  grid, g, box, pbox, use_box):
@@ -330,25 +355,7 @@ def _trace_inner(origin, ends, hit, resolution, resfac, lkeys, lmarks, lh_keys, 
             st[1] = i
             st[2] = nl
             return
-        gx = (kx >> BSHIFT) - g[0]
-        gy = (ky >> BSHIFT) - g[1]
-        gz = (kz >> BSHIFT) - g[2]
-        if 0 <= gx < g[3] and 0 <= gy < g[4] and 0 <= gz < g[5]:
-            gi = (gx * g[4] + gy) * g[5] + gz
-            lid = grid[gi]
-            if lid < 0:
-                lid = nl
-                grid[gi] = nl
-                lkeys[nl] = bkey
-                nl += 1
-        else:
-            s = _local_slot(lh_keys, bkey)
-            if lh_keys[s] == -1:
-                lh_keys[s] = bkey
-                lh_vals[s] = nl
-                lkeys[nl] = bkey
-                nl += 1
-            lid = lh_vals[s]
+        lid, nl = _local_brick(bkey, kx, ky, kz, grid, g, lkeys, lh_keys, lh_vals, nl)
         c = _cell(kx, ky, kz)
         lmarks[lid, c >> 6] |= _U1 << (np.uint64(c) & _U63)
 
@@ -374,91 +381,29 @@ def _trace_inner(origin, ends, hit, resolution, resfac, lkeys, lmarks, lh_keys, 
         st[2] = nl
         return
     halfres = np.float64(np.float32(resolution * 0.5))
-    fo0 = np.float64(ox)
-    fo1 = np.float64(oy)
-    fo2 = np.float64(oz)
     cbk = np.int64(-1)
     lid = 0
     i0 = st[1] if st[0] == 1 else 0
     for i in range(i0, n):
-        kex = _key(ends[i, 0], resfac)
-        key_ = _key(ends[i, 1], resfac)
-        kez = _key(ends[i, 2], resfac)
-        if (kex < 0 or key_ < 0 or kez < 0 or kex >= KEY_LIMIT or key_ >= KEY_LIMIT
-                or kez >= KEY_LIMIT):
+        (ok, need, kex, key_, kez, s0, s1, s2, t0, t1, t2, e0, e1, e2, flen,
+         guard) = _ray_setup(ends, i, ox, oy, oz, kox, koy, koz, resolution, resfac, halfres)
+        if not ok:
             continue
-        if kex == kox and key_ == koy and kez == koz:
-            continue
-        need = 4 + (abs((kex >> BSHIFT) - (kox >> BSHIFT)) + abs((key_ >> BSHIFT) - (koy >> BSHIFT))
-                    + abs((kez >> BSHIFT) - (koz >> BSHIFT)))
         if 2 * (nl + need) > cap:
             st[0] = 1
             st[1] = i
             st[2] = nl
             return
-        dx = ends[i, 0] - ox
-        dy = ends[i, 1] - oy
-        dz = ends[i, 2] - oz
-        length = np.float32(math.sqrt(np.float64(dx * dx + dy * dy + dz * dz)))
-        d0 = dx / length
-        d1 = dy / length
-        d2 = dz / length
-        # step, first border crossing (tMax) and crossing period (tDelta) per axis, in
-        # OctoMap's precision: voxel border in double, half resolution rounded to float
-        s0 = 0
-        t0 = _MAXF
-        e0 = _MAXF
-        if d0 != 0.0:
-            s0 = 1 if d0 > 0.0 else -1
-            b = (np.float64(kox - KEY_OFFSET) + 0.5) * resolution + s0 * halfres
-            t0 = (b - fo0) / np.float64(d0)
-            e0 = resolution / abs(np.float64(d0))
-        s1 = 0
-        t1 = _MAXF
-        e1 = _MAXF
-        if d1 != 0.0:
-            s1 = 1 if d1 > 0.0 else -1
-            b = (np.float64(koy - KEY_OFFSET) + 0.5) * resolution + s1 * halfres
-            t1 = (b - fo1) / np.float64(d1)
-            e1 = resolution / abs(np.float64(d1))
-        s2 = 0
-        t2 = _MAXF
-        e2 = _MAXF
-        if d2 != 0.0:
-            s2 = 1 if d2 > 0.0 else -1
-            b = (np.float64(koz - KEY_OFFSET) + 0.5) * resolution + s2 * halfres
-            t2 = (b - fo2) / np.float64(d2)
-            e2 = resolution / abs(np.float64(d2))
-        flen = np.float64(length)
         x = kox
         y = koy
         z = koz
-        guard = 2 * (abs(kex - kox) + abs(key_ - koy) + abs(kez - koz)) + 8
         while True:
             if use_box and not (bx0 <= x <= bx1 and by0 <= y <= by1 and bz0 <= z <= bz1):
                 break  # left the (convex) box: OctoMap stops clearing this ray here
             bkey = _pack(x >> BSHIFT, y >> BSHIFT, z >> BSHIFT)
             if bkey != cbk:
                 cbk = bkey
-                gx = (x >> BSHIFT) - g[0]
-                gy = (y >> BSHIFT) - g[1]
-                gz = (z >> BSHIFT) - g[2]
-                if 0 <= gx < g[3] and 0 <= gy < g[4] and 0 <= gz < g[5]:
-                    gi = (gx * g[4] + gy) * g[5] + gz
-                    lid = grid[gi]
-                    if lid < 0:
-                        lid = nl
-                        grid[gi] = nl
-                        lkeys[nl] = bkey
-                        nl += 1
-                else:
-                    s = _local_slot(lh_keys, bkey)
-                    if lh_keys[s] == -1:
-                        lh_keys[s] = bkey
-                        lh_vals[s] = nl
-                        lkeys[nl] = bkey
-                        nl += 1
-                    lid = lh_vals[s]
+                lid, nl = _local_brick(bkey, x, y, z, grid, g, lkeys, lh_keys, lh_vals, nl)
             c = _cell(x, y, z)
             lmarks[lid, WORDS + (c >> 6)] |= _U1 << (np.uint64(c) & _U63)
             # advance along the axis whose border comes first (OctoMap's tie order)
