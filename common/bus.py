@@ -2,10 +2,11 @@
 
 A :class:`Bus` is one Zenoh session for one service of one vehicle.  It builds every key through
 :mod:`common.keys`, encodes and decodes through :mod:`common.codec`, picks QoS from the topic
-(pose, setpoints and commands: real-time priority, express, never dropped; scans and map data:
-data priority, dropped under congestion), declares the service's liveliness token, and keeps
-per-topic counters.  A payload that fails to decode is logged with its key and counted; it never
-reaches service code and never kills the service.
+(pose, setpoints and commands: real-time priority, express, never dropped; scans and snapshot
+replies: data priority, dropped under congestion; map deltas: data priority, never dropped),
+declares the service's liveliness token, and keeps per-topic counters.  A payload that fails to
+decode is logged with its key and counted; it never reaches service code and never kills the
+service.
 """
 
 from __future__ import annotations
@@ -55,8 +56,14 @@ def qos_for(topic: str) -> QoS:
     """QoS of a topic: control traffic is real-time/express/blocking, bulk data droppable."""
     if any(topic == t or (t.endswith("/") and topic.startswith(t)) for t in _CONTROL_TOPICS):
         return QoS(zenoh.Priority.REAL_TIME, zenoh.CongestionControl.BLOCK, True)
-    if topic in ("scan", "map/update", "map"):
+    if topic in ("scan", "map"):
         return QoS(zenoh.Priority.DATA, zenoh.CongestionControl.DROP, False)
+    if topic == "map/update":
+        # Deltas: a dropped one leaves its cells missing from every replica until they change
+        # again (a trunk the planners never learn of), so they queue rather than drop.  A slow
+        # consumer throttles the mapper's publishing; its scan inbox then drops the oldest
+        # scans, and the map stays consistent.
+        return QoS(zenoh.Priority.DATA, zenoh.CongestionControl.BLOCK, False)
     return QoS(zenoh.Priority.INTERACTIVE_HIGH, zenoh.CongestionControl.BLOCK, False)
 
 

@@ -103,3 +103,5 @@ def test_qos_classes() -> None:
     assert qos_for("mission/cmd").congestion == zenoh.CongestionControl.BLOCK
     assert qos_for("scan").congestion == zenoh.CongestionControl.DROP
     assert qos_for("map/update").priority == zenoh.Priority.DATA
+    # deltas must not be dropped: a lost one hides its cells from every replica
+    assert qos_for("map/update").congestion == zenoh.CongestionControl.BLOCK
