@@ -64,7 +64,16 @@ def test_query_liveliness_and_timeout(zenoh_endpoint) -> None:
                 b.get("explore/goal", timeout_s=0.5)
             a.queryable("explore/goal", lambda params: Goal(stamp=1.0, goal_id=int(params[3:] or 0),
                                                             position=(1, 2, 3)))
-            goal = b.get("explore/goal", parameters="id=7", timeout_s=5)
+            # the declaration reaches the router asynchronously: a query routed before it
+            # finds no queryable and times out, so ask again until it answers (10 s at most)
+            deadline = time.monotonic() + 10
+            goal = None
+            while goal is None:
+                try:
+                    goal = b.get("explore/goal", parameters="id=7", timeout_s=1.0)
+                except BusTimeout:
+                    if time.monotonic() > deadline:
+                        raise
             assert goal.goal_id == 7 and goal.position == (1.0, 2.0, 3.0)
         with Bus(cfg, service="probe2") as c:
             deadline = time.monotonic() + 10
