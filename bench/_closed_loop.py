@@ -312,7 +312,7 @@ def run_exploration(
         from services.world.core.lidar import vlp16_pattern
 
         dirs, rings = vlp16_pattern(cfg.azimuth_step_deg)
-        model = replace(model, dirs=dirs, rings=rings,
+        model = replace(model, dirs=dirs, rings=rings, fire_s=None,
                         info={**model.info, "azimuth_step_deg": cfg.azimuth_step_deg})
     lidar = Lidar(model, RayCaster(scene), np.random.default_rng(seed))
 

@@ -38,7 +38,8 @@ def _free_port() -> int:
 
 def _scan(stamp: float, rng: np.random.Generator) -> Scan:
     pts = rng.uniform(-30, 30, (VLP16_POINTS, 3)).astype(np.float32)
-    return Scan(stamp=stamp, points=pts, sensor_pose=Transform(), sensor_model="vlp16",
+    return Scan(stamp=stamp, points=pts, times_s=np.zeros(len(pts), np.float32),
+                sensor_pose=Transform(), sensor_model="vlp16",
                 max_range_m=100.0)
 
 

@@ -139,6 +139,11 @@ def decode(payload: bytes | bytearray | memoryview, expected: type[M]) -> M:
     name, version, fields = envelope["t"], envelope["v"], envelope["d"]
     if name != expected.__name__:
         raise DecodeError(f"wrong message type: got {name!r}, expected {expected.__name__!r}")
+    if isinstance(version, int) and not isinstance(version, bool) and version < SCHEMA_VERSION:
+        raise DecodeError(
+            f"outdated schema version {version} for {name}: this build speaks "
+            f"{SCHEMA_VERSION} (the sender runs an older flexhil; upgrade it)"
+        )
     if version != SCHEMA_VERSION:
         raise DecodeError(
             f"unknown schema version {version!r} for {name} (this build speaks {SCHEMA_VERSION})"

@@ -29,7 +29,9 @@ from pydantic import (
     field_validator,
 )
 
-SCHEMA_VERSION = 1
+#: Wire schema of every message.  2: ``Scan.times_s`` (per-point time) and the sensor's
+#: sweep motion, ``Pose.health``; version-1 payloads are refused with a DecodeError.
+SCHEMA_VERSION = 2
 
 #: Tolerance on |q| - 1 before a quaternion is rejected.
 QUAT_TOLERANCE = 1e-3
@@ -185,6 +187,8 @@ class Clock(Message):
 
 
 PoseSource = Literal["truth", "mocap", "estimate"]
+#: Health of an estimated pose (SLAM): ``lost`` is no pose at all for navigation.
+PoseHealth = Literal["tracking", "degraded", "lost"]
 
 
 class Pose(Message):
@@ -193,6 +197,9 @@ class Pose(Message):
     ``position`` m, ``orientation`` quaternion (x, y, z, w) body FLU -> frame, ``velocity_mps``
     (ENU, m/s) and ``angular_velocity_radps`` (body, rad/s) optional.  ``latency_s`` is the
     capture-to-publication latency the source reports (mocap), ``tracking_valid`` its quality flag.
+    ``health`` (estimates only, else ``None``): ``tracking``, ``degraded`` or ``lost``, with
+    ``health_reason`` saying why it is not ``tracking``; a ``lost`` estimate also carries
+    ``tracking_valid=False``, so consumers that only know that flag treat it as no pose.
     """
 
     position: Vec3
@@ -204,6 +211,8 @@ class Pose(Message):
     latency_s: FiniteFloat | None = None
     tracking_valid: bool = True
     error_m: FiniteFloat | None = None
+    health: PoseHealth | None = None
+    health_reason: str = ""
 
     _unit = field_validator("orientation")(classmethod(lambda cls, q: _unit_quat(q)))
 
@@ -227,28 +236,40 @@ class Imu(Message):
 
 
 class Scan(Message):
-    """One 3D LIDAR sweep.
+    """One 3D LIDAR sweep, as a spinning sensor produces it.
 
-    ``points``: (N, 3) float32, metres, in the sensor frame (x forward, y left, z up).
-    ``sensor_pose``: the sensor's pose in the world (ENU) at scan time.
+    ``points``: (N, 3) float32, metres, each in the sensor frame (x forward, y left, z up) *at
+    its own firing instant*: a sweep taken while moving is motion-distorted, as a real driver's
+    output is.  ``times_s``: (N,) float32, s, each point's firing instant relative to ``stamp``
+    (the end of the sweep, so the offsets lie in ``[-sweep period, 0]``).
+    ``sensor_pose``: the sensor's pose in the world (ENU) at ``stamp``.
+    ``sensor_velocity_mps`` (world ENU, m/s) and ``sensor_angular_velocity_radps`` (sensor
+    frame, rad/s), optional: the sensor's mean motion over the sweep as the producer knows it
+    (the simulator: truth; a real driver: ``None``).  A consumer that maps with ``sensor_pose``
+    de-skews with them (the mapper); an estimator must not read them.  A de-skewed scan (all
+    points in the sensor frame at ``stamp``) has ``times_s`` all zero.
     A point whose range is >= ``max_range_m`` marks a ray with no return: consumers clear free
     space along it up to their own range limit and mark nothing occupied (OctoMap semantics).
     ``rings`` (N,) uint8 optional: laser channel of each point.
     """
 
     points: Points3f
+    times_s: Float32Array
     sensor_pose: Transform
     sensor_model: str
     max_range_m: FiniteFloat = Field(gt=0.0)
+    sensor_velocity_mps: Vec3 | None = None
+    sensor_angular_velocity_radps: Vec3 | None = None
     rings: UInt8Array | None = None
     seq: int = 0
 
-    @field_validator("rings")
+    @field_validator("times_s", "rings")
     @classmethod
-    def _rings_len(cls, v: np.ndarray | None, info: ValidationInfo) -> np.ndarray | None:
+    def _per_point(cls, v: np.ndarray | None, info: ValidationInfo) -> np.ndarray | None:
         pts = info.data.get("points")
         if v is not None and pts is not None and len(v) != len(pts):
-            raise ValueError(f"rings has {len(v)} entries but points has {len(pts)}")
+            raise ValueError(f"{info.field_name} has {len(v)} entries but points has "
+                             f"{len(pts)}")
         return v
 
 

@@ -115,6 +115,8 @@ TABLE: tuple[Topic, ...] = (
     Topic("pose/estimate", Pose, CONTROL, "SLAM pose estimate with health"),
     Topic("imu", Imu, CONTROL, "inertial samples"),
     Topic("scan", Scan, BULK_DROP, "LIDAR scan, sensor frame, per-point time"),
+    Topic("scan/deskewed", Scan, BULK_DROP,
+          "scan de-skewed to its stamp, posed by SLAM (the map's input with an estimate)"),
     Topic("map/update", MapUpdate, BULK_BLOCK, "occupancy map delta (<= 5 Hz)"),
     Topic("map", MapSnapshot, BULK_DROP, "map snapshot (queryable, OctoMap .bt)"),
     Topic("explore/goal", Goal, INTERACTIVE, "next exploration goal"),

@@ -28,6 +28,7 @@ def make_scans(n: int, n_az: int = 240, seed: int = 5) -> list[Scan]:
         R = quat_to_matrix(q)
         sensor = (world - pos) @ R
         out.append(Scan(stamp=float(k), points=sensor.astype(np.float32),
+                        times_s=np.zeros(len(sensor), np.float32),
                         sensor_pose=Transform(position=tuple(pos), orientation=q),
                         sensor_model="vlp16", max_range_m=100.0, seq=k))
     return out

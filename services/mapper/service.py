@@ -1,6 +1,7 @@
 """The ``mapper`` service: the Zenoh shell around :class:`services.mapper.mapper.Mapper`.
 
-Subscribes ``scan``; publishes ``map/update`` (cells whose class changed, at most
+Subscribes ``scan`` (``scan/deskewed`` from SLAM when the profile's pose source is
+``estimate``); publishes ``map/update`` (cells whose class changed, at most
 ``update_rate_hz`` times a second; the first one after start is a full dump); answers ``get`` on
 ``map`` with a :class:`~common.messages.MapSnapshot`; snapshots to ``<data_dir>/<vehicle>/``
 every ``snapshot_period_s`` and on shutdown, journalling every scan in between.
@@ -64,7 +65,11 @@ def run(ctx: ServiceContext) -> None:
             log.warning("storage event: %s (%s)", ev.detail, ev.data.get("action"))
             ctx.bus.publish("event/storage", ev)
 
-    ctx.bus.subscribe("scan", on_scan, Scan)
+    if getattr(getattr(ctx, "profile", None), "pose_source", "truth") == "estimate":
+        # SLAM profiles: the scans SLAM de-skewed and posed, never the simulator's pose.
+        ctx.bus.subscribe("scan/deskewed", on_scan, Scan)
+    else:
+        ctx.bus.subscribe("scan", on_scan, Scan)
     ctx.bus.queryable("map", on_get)
     update_pub = ctx.bus.publisher("map/update")
     update_period = 1.0 / params.update_rate_hz

@@ -11,7 +11,8 @@ SPEC = ServiceSpec(
     params=Params,
     cli="services.mapper.cli:app",
     publishes=("map/update", "event/storage"),
-    subscribes=("scan",),
+    # scan/deskewed (posed by SLAM) instead of scan when the profile's pose_source is estimate.
+    subscribes=("scan", "scan/deskewed"),
     answers=("map",),
     hosts=("ground", "onboard"),
     replay="services.mapper.replay:rebuild",

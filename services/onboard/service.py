@@ -164,6 +164,7 @@ class Onboard:
         self._vision_next = 0.0
         self._last_state_pub = -math.inf
         self._bad_frames = 0
+        self._invalid_poses = 0
 
     # -------------------------------------------------------------- subscriptions
 
@@ -176,8 +177,15 @@ class Onboard:
 
     def on_pose(self, msg: Pose) -> None:
         now = time.monotonic()
-        if not msg.tracking_valid:
-            return  # an invalid mocap frame is no pose: let the staleness failsafe decide
+        if not msg.tracking_valid or msg.health == "lost":
+            # An invalid mocap frame, or a SLAM estimate that lost track, is no pose: the
+            # stale-pose failsafe decides (hold, then land), as when the pose stops.
+            self._invalid_poses += 1
+            if self._invalid_poses == 1 or self._invalid_poses % 500 == 0:
+                log.warning("ignoring %d invalid pose(s) (latest: %s%s)", self._invalid_poses,
+                            msg.health or "tracking_valid=false",
+                            f": {msg.health_reason}" if msg.health_reason else "")
+            return
         if msg.frame != "world":
             self._bad_frames += 1
             if self._bad_frames == 1 or self._bad_frames % 500 == 0:

@@ -1,17 +1,18 @@
-"""Spec of the ``slam`` service (declared, not built yet; see :class:`common.spec.ServiceSpec`)."""
+"""Spec of the ``slam`` service (see :class:`common.spec.ServiceSpec`)."""
 
 from __future__ import annotations
 
 from common.spec import ServiceSpec
+from services.slam.params import Params
 
-# What DESIGN.md asks of it, so the topic table and the access rules already know the service;
-# its command exits 3 ("not built yet") until services/slam/cli.py exists.
+# scan + imu in, pose/estimate (and the de-skewed scan for the mapper) out; the truth or mocap
+# pose (params.seed_from) seeds the first estimate and afterwards serves evaluation only.
 SPEC = ServiceSpec(
     name="slam",
-    help="SLAM pose estimation from scans and IMU.",
-    publishes=("pose/estimate",),
-    subscribes=("scan", "imu"),
+    help="SLAM: LIDAR-inertial odometry, pose/estimate with health from scan and imu.",
+    params=Params,
+    cli="services.slam.cli:app",
+    publishes=("pose/estimate", "scan/deskewed"),
+    subscribes=("scan", "imu", "pose/truth", "pose/mocap"),
     hosts=("ground", "onboard"),
-    built=False,
-    note="no services/slam/cli.py yet",
 )

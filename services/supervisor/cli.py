@@ -163,6 +163,22 @@ def _print_recording(summary: dict[str, object]) -> None:
                   + (f", [red]missed {missed}[/]" if missed else "") + ")")
 
 
+#: ``flexhil demo`` runs the world this many times faster than real time unless the profile
+#: sets the world's speed itself (sim-slam: SLAM needs the time) or ``--speed`` is given.
+DEMO_SPEED = 2.0
+
+
+def _demo_speed(profile: str, sets: list[str]) -> float:
+    from common.config import load_profile
+
+    prof = load_profile(profile, sets=sets)
+    if "world" in prof.enabled_services():
+        own = prof.service("world").params.get("speed")
+        if own is not None:
+            return float(own)
+    return DEMO_SPEED
+
+
 def up(
     profile: ProfileOpt = "sim",
     sets: SetOpt = None,
@@ -202,7 +218,7 @@ def demo(
     sets: SetOpt = None,
     router: RouterOpt = None,
     run_dir: RunDirOpt = None,
-    speed: SpeedOpt = 2.0,
+    speed: SpeedOpt = None,
     max_wall_s: Annotated[float, typer.Option("--max-wall-s", help="wall-time limit")] = 600.0,
     no_record: NoRecordOpt = False,
     log_level: LogLevelOpt = "WARNING",
@@ -211,6 +227,8 @@ def demo(
     from services.supervisor.report import report_from_run
 
     try:
+        if speed is None:
+            speed = _demo_speed(profile, sets or [])
         res = _run(profile, sets or [], router, run_dir, speed, "landed", max_wall_s,
                    "progress", log_level, record=not no_record)
     except ConfigError as exc:

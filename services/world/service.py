@@ -7,8 +7,14 @@ Two modes, chosen from the profile (``params.mode: auto``):
   its contacts with the scene, and publishes ``clock``, ``pose/truth``, ``imu`` and ``scan`` at
   their rates in sim time, ``speed`` times faster than real time (0: as fast as possible).
 * **twin** (HIL profiles): a kinematic twin follows ``pose/mocap``; the LIDAR scans the virtual
-  scene at the twin's pose at the sensor rate, and a contact between the twin's body and a
-  virtual obstacle publishes ``event/collision`` at once, from the pose callback.
+  scene along the twin's recent poses at the sensor rate, and a contact between the twin's body
+  and a virtual obstacle publishes ``event/collision`` at once, from the pose callback.
+
+Scans are sweeps of a spinning sensor in both modes: each ray is cast from the sensor pose at
+its firing instant (the poses of the last sweep, kept in a
+:class:`~services.world.core.trajectory.PoseHistory`), each point is in the sensor frame of that
+instant with its time offset, and the message carries the pose at the stamp (the sweep's end)
+and the sweep's mean motion; see :class:`common.messages.Scan`.
 
 pybullet (``p.DIRECT``, headless; :mod:`services.world.bullet`) holds the scene's collision
 primitives (cylinders, spheres, boxes, meshes; the ground is left to the vehicle model) and the
@@ -36,6 +42,7 @@ from services.world.bullet import BulletScene
 from services.world.core.contact import CollisionTracker, Contact
 from services.world.core.imu import ImuModel, ImuSpec
 from services.world.core.lidar import Lidar, RayCaster, make_sensor
+from services.world.core.trajectory import PoseHistory, PoseTrack
 from services.world.params import Params
 
 log = logging.getLogger(__name__)
@@ -57,7 +64,9 @@ class ScanWorker:
 
     One scan at a time, in submission order: the noise stream (and so the scans) depend only on
     the seed and the poses, never on timing.  ``submit`` blocks while the previous scan is still
-    being cast, which keeps the simulation at most one scan ahead of its sensor.
+    being cast, which keeps the simulation at most one scan ahead of its sensor.  Each sweep is
+    cast from the sensor's poses over its period (:meth:`Lidar.sweep`: motion distortion, per-
+    point times); the message carries the pose at the stamp and the mean sweep motion.
     """
 
     def __init__(self, lidar: Lidar, publish: Publish, max_range_m: float, name: str) -> None:
@@ -68,15 +77,15 @@ class ScanWorker:
         self.seq = 0
         self.cast_s = 0.0
         self.errors = 0
-        self._q: queue.Queue[tuple[float, np.ndarray, np.ndarray] | None] = queue.Queue(1)
+        self._q: queue.Queue[tuple[float, PoseTrack] | None] = queue.Queue(1)
         self._thread = threading.Thread(target=self._loop, name="scan", daemon=True)
         self._thread.start()
 
-    def submit(self, stamp: float, position: np.ndarray, orientation: np.ndarray,
-               stop: threading.Event) -> None:
+    def submit(self, stamp: float, track: PoseTrack, stop: threading.Event) -> None:
+        """Queue the sweep ending at ``stamp`` over the sensor poses ``track``."""
         while not stop.is_set():
             try:
-                self._q.put((stamp, position, orientation), timeout=0.2)
+                self._q.put((stamp, track), timeout=0.2)
                 return
             except queue.Full:
                 continue
@@ -87,18 +96,21 @@ class ScanWorker:
             try:
                 if item is None:
                     return
-                stamp, pos, q = item
+                stamp, track = item
                 t0 = time.perf_counter()
                 try:
-                    pts, rings = self.lidar.scan(pos, q)
+                    sw = self.lidar.sweep(track, stamp)
                 except SensorError as exc:
                     self.errors += 1
                     log.warning("scan at t=%.3f skipped: %s", stamp, exc)
                     continue
                 self.cast_s += time.perf_counter() - t0
-                msg = Scan(stamp=stamp, points=pts, rings=rings, sensor_model=self.name,
-                           max_range_m=self.max_range_m, seq=self.seq,
-                           sensor_pose=Transform(position=tuple(pos), orientation=tuple(q)))
+                msg = Scan(stamp=stamp, points=sw.points, times_s=sw.times_s, rings=sw.rings,
+                           sensor_model=self.name, max_range_m=self.max_range_m, seq=self.seq,
+                           sensor_pose=Transform(position=tuple(sw.position),
+                                                 orientation=tuple(sw.orientation)),
+                           sensor_velocity_mps=tuple(sw.velocity_mps),
+                           sensor_angular_velocity_radps=tuple(sw.angular_velocity_radps))
                 self.seq += 1
                 try:
                     self.publish("scan", msg)
@@ -217,6 +229,8 @@ class SimLoop:
                                          lidar.model.name)
                 self._closers.insert(0, self.worker.close)
                 self.scan_rate_hz = lidar.model.rate_hz
+                # Two sweeps of sensor poses: the sweep being cast and some margin.
+                self.history = PoseHistory(2.0 * lidar.model.period_s + 0.1)
             self.imu = ImuModel(ImuSpec(
                 gyro_noise_density=params.imu.gyro_noise_density,
                 gyro_bias_random_walk=params.imu.gyro_bias_random_walk,
@@ -231,6 +245,9 @@ class SimLoop:
         self.mount = mount_of(params)
         self.tracker = CollisionTracker(params.twin.collision_repeat_s)
         self.step_index = 0
+        s0 = self.vehicle.state
+        self._start_state = (np.array(s0.position, dtype=np.float64),
+                             np.array(s0.orientation_xyzw, dtype=np.float64))
 
     def _due(self, rate_hz: float) -> bool:
         """True on the steps where a ``rate_hz`` stream is due (a fixed grid in sim time)."""
@@ -269,10 +286,17 @@ class SimLoop:
                                           1.0 / p_cfg.imu.rate_hz)
             self.publish("imu", Imu(stamp=t, angular_velocity_radps=tuple(gyro),
                                     linear_acceleration_mps2=tuple(accel)))
-        if self.worker is not None and self._due(self.scan_rate_hz):
+        if self.worker is not None:
             pos, q = compose(s.position, s.orientation_xyzw, *self.mount)
-            self.worker.submit(t, pos, q, stop)
-            self.stats.scans += 1
+            if self.step_index == 1:
+                # The sensor sat at the start pose before the first step.
+                p0, q0 = compose(*self._start_state, *self.mount)
+                self.history.append(0.0, p0, q0)
+            self.history.append(t, pos, q)
+            if self._due(self.scan_rate_hz):
+                period = self.worker.lidar.model.period_s
+                self.worker.submit(t, self.history.track(t - period, t), stop)
+                self.stats.scans += 1
         self.stats.steps += 1
         self.stats.sim_time_s = t
 
@@ -352,6 +376,8 @@ class Twin:
                 raise
             self.worker = ScanWorker(lidar, publish, lidar.model.max_range_m, lidar.model.name)
             self.scan_rate_hz = lidar.model.rate_hz
+        # Sensor poses of the last sweeps, from the poses received (the twin's trajectory).
+        self.history = PoseHistory(2.0 / self.scan_rate_hz + 0.1)
 
     def on_pose(self, msg: Pose) -> None:
         """A pose of the real vehicle: move the twin, report a contact at once."""
@@ -367,6 +393,7 @@ class Twin:
             self._pose = msg
             self._pose_wall = time.monotonic()
             self.poses += 1
+            self.history.append(msg.stamp, *compose(msg.position, msg.orientation, *self.mount))
             if not self.params.collisions:
                 return
             contacts = self.bullet.contacts_near(msg.position, msg.orientation)
@@ -382,8 +409,11 @@ class Twin:
             pose, age = self._pose, time.monotonic() - self._pose_wall
         if pose is None or self.worker is None or age > self.params.twin.pose_timeout_s:
             return False
-        pos, q = compose(pose.position, pose.orientation, *self.mount)
-        self.worker.submit(pose.stamp, pos, q, stop)
+        period = 1.0 / self.scan_rate_hz
+        with self._lock:
+            track = self.history.track(pose.stamp - period, pose.stamp)
+        # Where the pose stream is sparser than the sweep, the twin holds its last pose.
+        self.worker.submit(pose.stamp, track, stop)
         return True
 
     def close(self) -> None:

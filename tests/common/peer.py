@@ -56,7 +56,8 @@ def main(argv: list[str]) -> int:
                                            orientation=(0, 0, 0, 1)))
             time.sleep(0.01)
         pts = np.arange(300, dtype=np.float32).reshape(100, 3)
-        bus.publish("scan", Scan(stamp=1.0, points=pts, sensor_pose=Transform(),
+        bus.publish("scan", Scan(stamp=1.0, points=pts, times_s=np.zeros(len(pts), np.float32),
+                                 sensor_pose=Transform(),
                                  sensor_model="vlp16", max_range_m=100.0))
         time.sleep(0.5)
     return 0

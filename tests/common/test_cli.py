@@ -37,6 +37,6 @@ def test_each_service_takes_the_common_flags(svc: str) -> None:
 
 
 def test_unbuilt_service_says_so_and_fails() -> None:
-    out = _cli("slam", "--profile", "sim-slam")
+    out = _cli("lidar", "--profile", "autonomous")
     assert out.returncode != 0
     assert "not built yet" in out.stderr

@@ -14,6 +14,7 @@ from hypothesis.extra.numpy import arrays
 from common.codec import decode, encode
 from common.errors import DecodeError, FlexhilError
 from common.messages import (
+    SCHEMA_VERSION,
     Clock,
     Event,
     ExploreStatus,
@@ -58,12 +59,17 @@ STRATEGIES: dict[type[Message], st.SearchStrategy[Message]] = {
     Pose: st.builds(Pose, stamp=stamp, position=vec3, orientation=quats(),
                     velocity_mps=st.none() | vec3,
                     source=st.sampled_from(["truth", "mocap", "estimate"]),
-                    latency_s=st.none() | st.floats(0, 1)),
+                    latency_s=st.none() | st.floats(0, 1),
+                    health=st.none() | st.sampled_from(["tracking", "degraded", "lost"]),
+                    health_reason=st.text(max_size=20)),
     Imu: st.builds(Imu, stamp=stamp, angular_velocity_radps=vec3,
                    linear_acceleration_mps2=vec3, orientation=st.none() | quats()),
-    Scan: st.builds(Scan, stamp=stamp, points=pts("float32"), sensor_pose=transforms,
-                    sensor_model=st.sampled_from(["vlp16", "hokuyo-slipring"]),
-                    max_range_m=st.floats(1, 200)),
+    Scan: pts("float32").flatmap(lambda p: st.builds(
+        Scan, stamp=stamp, points=st.just(p),
+        times_s=arrays("float32", (len(p),), elements=st.floats(-0.125, 0, width=32)),
+        sensor_pose=transforms, sensor_model=st.sampled_from(["vlp16", "hokuyo-slipring"]),
+        max_range_m=st.floats(1, 200), sensor_velocity_mps=st.none() | vec3,
+        sensor_angular_velocity_radps=st.none() | vec3)),
     MapUpdate: st.integers(0, 40).flatmap(lambda n: st.builds(
         MapUpdate, stamp=stamp, resolution_m=st.floats(0.01, 1),
         centers=arrays("float32", (n, 3), elements=st.floats(-50, 50, width=32)),
@@ -109,18 +115,20 @@ def test_round_trip(cls: type[Message]) -> None:
 
 
 def test_arrays_travel_as_raw_bytes_not_lists() -> None:
-    scan = Scan(stamp=0, points=np.zeros((28800, 3), np.float32), sensor_pose=Transform(),
+    scan = Scan(stamp=0, points=np.zeros((28800, 3), np.float32),
+                times_s=np.zeros(28800, np.float32), sensor_pose=Transform(),
                 sensor_model="vlp16", max_range_m=100)
     payload = encode(scan)
-    # 28,800 * 3 * 4 bytes of data plus a small envelope; a list encoding would be ~3x larger.
-    assert 345_600 <= len(payload) < 345_600 + 512
+    # 28,800 * (3 + 1) * 4 bytes of data plus a small envelope; a list encoding would be ~3x
+    # larger.
+    assert 460_800 <= len(payload) < 460_800 + 512
 
 
 def _pose() -> Pose:
     return Pose(stamp=1.0, position=(1, 2, 3), orientation=(0, 0, 0, 1))
 
 
-def _raw(t: str, d: dict, v: int = 1) -> bytes:
+def _raw(t: str, d: dict, v: int = SCHEMA_VERSION) -> bytes:
     return msgpack.packb({"t": t, "v": v, "d": d}, use_bin_type=True)
 
 
@@ -128,9 +136,19 @@ def _nd(arr: np.ndarray) -> msgpack.ExtType:
     return msgpack.ExtType(1, msgpack.packb([arr.dtype.name, list(arr.shape)]) + arr.tobytes())
 
 
-def _scan_fields(points: object) -> dict:
-    return {"stamp": 0.0, "points": points, "sensor_pose": {"position": [0, 0, 0],
-            "orientation": [0, 0, 0, 1]}, "sensor_model": "vlp16", "max_range_m": 100.0}
+def _scan_fields(points: object, times: object | None = None) -> dict:
+    n = len(points) if isinstance(points, np.ndarray) else 10
+    return {"stamp": 0.0, "points": points,
+            "times_s": _nd(np.zeros(n, np.float32)) if times is None else times,
+            "sensor_pose": {"position": [0, 0, 0], "orientation": [0, 0, 0, 1]},
+            "sensor_model": "vlp16", "max_range_m": 100.0}
+
+
+def _v1_scan() -> bytes:
+    """A scan as a schema-1 build sent it: no per-point times."""
+    fields = _scan_fields(_nd(np.zeros((10, 3), np.float32)))
+    del fields["times_s"]
+    return _raw("Scan", fields, v=1)
 
 
 BAD = {
@@ -159,6 +177,23 @@ BAD = {
         1, msgpack.packb(["float32", [10, 3]]) + b"\0" * 20))), Scan, "truncated"),
     "bad dtype name": (_raw("Scan", _scan_fields(msgpack.ExtType(
         1, msgpack.packb(["object", [1, 3]]) + b"\0" * 24))), Scan, "not allowed"),
+    "schema 1 scan (no times)": (_v1_scan(), Scan,
+                                 "outdated schema version 1 for Scan: this build speaks"),
+    "schema 1 pose": (_raw("Pose", {"stamp": 1.0, "position": [0, 0, 0],
+                                    "orientation": [0, 0, 0, 1]}, v=1), Pose,
+                      "outdated schema version 1 for Pose"),
+    "scan without times": (_raw("Scan", {k: v for k, v in _scan_fields(
+        _nd(np.zeros((10, 3), np.float32))).items() if k != "times_s"}), Scan,
+        "missing field 'times_s'"),
+    "times length": (_raw("Scan", _scan_fields(_nd(np.zeros((10, 3), np.float32)),
+                                               _nd(np.zeros(9, np.float32)))), Scan,
+                     "times_s has 9 entries but points has 10"),
+    "times dtype": (_raw("Scan", _scan_fields(_nd(np.zeros((10, 3), np.float32)),
+                                              _nd(np.zeros(10, np.float64)))), Scan,
+                    "array dtype is float64, expected float32"),
+    "bad health": (_raw("Pose", {"stamp": 1.0, "position": [0, 0, 0],
+                                 "orientation": [0, 0, 0, 1], "health": "fine"}), Pose,
+                   "health"),
     "unknown schema version": (_raw("Pose", {"stamp": 1.0, "position": [0, 0, 0],
                                              "orientation": [0, 0, 0, 1]}, v=99), Pose,
                                "unknown schema version 99"),
@@ -190,6 +225,7 @@ def test_random_bytes_never_raise_anything_but_decode_error(data: bytes) -> None
 @given(st.integers(0, 10_000), st.integers(0, 255))
 def test_mutated_payloads_never_raise_anything_but_decode_error(pos: int, byte: int) -> None:
     payload = bytearray(encode(Scan(stamp=0, points=np.ones((20, 3), np.float32),
+                                    times_s=np.zeros(20, np.float32),
                                     sensor_pose=Transform(), sensor_model="x", max_range_m=9)))
     payload[pos % len(payload)] = byte
     try:

@@ -91,12 +91,14 @@ def test_spec_roles_match_the_bus_calls(spec: ServiceSpec) -> None:
 
 
 def test_unbuilt_services_are_declared() -> None:
-    for name in ("slam", "lidar"):
+    for name in ("lidar",):
         spec = REGISTRY.get(name)
         assert not spec.built and spec.cli is None and spec.note
         assert spec.publishes
-    assert REGISTRY.get("slam").publishes == ("pose/estimate",)
     assert REGISTRY.get("lidar").publishes == ("scan",)
+    slam = REGISTRY.get("slam")
+    assert slam.built and "pose/estimate" in slam.publishes
+    assert {"scan", "imu"} <= set(slam.subscribes)
 
 
 @pytest.mark.parametrize("spec", [s for s in REGISTRY if s.built], ids=lambda s: s.name)

@@ -34,6 +34,11 @@ _OLD_TYPES = {
     "path/global": messages.Path, "path/local": messages.Path,
     "onboard/state": messages.OnboardState, "mission/cmd": messages.MissionCmd,
 }
+#: Topics added since the table exists, with their types (issue 14: SLAM's de-skewed scan).
+_ADDED = {"scan/deskewed": messages.Scan}
+_NAMES = ("clock", "pose/truth", "pose/mocap", "pose/estimate", "imu", "scan", "scan/deskewed",
+          "map/update", "map", "explore/goal", "explore/status", "explore/unreachable",
+          "path/global", "path/local", "onboard/state", "mission/cmd")
 _OLD_CONTROL = ("clock", "pose/", "imu", "path/local", "mission/cmd", "onboard/state", "event/")
 
 
@@ -51,8 +56,9 @@ def _old_qos(topic: str) -> tuple[zenoh.Priority, zenoh.CongestionControl, bool]
 
 
 def test_table_is_the_design_topic_list() -> None:
-    assert topics.NAMES == _OLD_TOPICS
-    assert keys.TOPICS == _OLD_TOPICS
+    assert topics.NAMES == _NAMES
+    assert keys.TOPICS == _NAMES
+    assert set(_NAMES) == set(_OLD_TOPICS) | set(_ADDED)
     assert [t.name for t in topics.TABLE if t.family] == ["event/<kind>"]
     assert len({t.name for t in topics.TABLE}) == len(topics.TABLE)
     assert topics.POSES == ("pose/truth", "pose/mocap", "pose/estimate")
@@ -64,8 +70,12 @@ def test_qos_unchanged(topic: str) -> None:
     assert (q.priority, q.congestion, q.express) == _old_qos(topic)
 
 
+def test_the_deskewed_scan_travels_like_the_scan() -> None:
+    assert qos_for("scan/deskewed") == qos_for("scan")
+
+
 def test_decode_types_unchanged() -> None:
-    assert messages.TOPIC_TYPES == _OLD_TYPES
+    assert messages.TOPIC_TYPES == {**_OLD_TYPES, **_ADDED}
     for name, cls in _OLD_TYPES.items():
         assert messages.type_for_topic(name) is cls
     assert messages.type_for_topic("event/collision") is Event

@@ -59,6 +59,7 @@ def test_sensor_frame_scan_lands_in_the_world_frame() -> None:
     # one point 2 m ahead of a sensor yawed +90 deg at (1, 1, 1): world (1, 3, 1)
     q = (0.0, 0.0, math.sin(math.pi / 4), math.cos(math.pi / 4))
     s = Scan(stamp=0.0, points=np.array([[2.0, 0.0, 0.0]], np.float32),
+             times_s=np.zeros(1, np.float32),
              sensor_pose=Transform(position=(1.0, 1.0, 1.0), orientation=q),
              sensor_model="test", max_range_m=50.0)
     m = Mapper(Params())
@@ -70,6 +71,7 @@ def test_sensor_frame_scan_lands_in_the_world_frame() -> None:
 def test_scan_range_limit_is_the_smaller_of_sensor_and_mapper() -> None:
     # sensor range 10 m: a point at 10 m is a no-return; it must not mark anything
     s = Scan(stamp=0.0, points=np.array([[10.0, 0.0, 0.0]], np.float32),
+             times_s=np.zeros(1, np.float32),
              sensor_pose=Transform(position=(0.05, 0.05, 0.05)), sensor_model="test",
              max_range_m=10.0)
     m = Mapper(Params(max_range_m=30.0))

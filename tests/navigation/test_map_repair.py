@@ -57,6 +57,7 @@ def _scans(n: int) -> list[Scan]:
         pos = np.array([2.0 * k, 0.5 * k, 1.5])
         pts = syn.scan_points(forest, pos, dirs, 100.0) - pos
         out.append(Scan(stamp=float(k), points=pts.astype(np.float32),
+                        times_s=np.zeros(len(pts), np.float32),
                         sensor_pose=Transform(position=tuple(pos), orientation=tuple(level)),
                         sensor_model="vlp16", max_range_m=100.0, seq=k))
     return out

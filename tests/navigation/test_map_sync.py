@@ -42,6 +42,7 @@ def scans() -> list[Scan]:
         pos = np.array([1.5 * k, 0.0, 1.5])
         pts = syn.scan_points(forest, pos, dirs, 100.0) - pos
         out.append(Scan(stamp=float(k), points=pts.astype(np.float32),
+                        times_s=np.zeros(len(pts), np.float32),
                         sensor_pose=Transform(position=tuple(pos), orientation=level),
                         sensor_model="vlp16", max_range_m=100.0, seq=k))
     return out

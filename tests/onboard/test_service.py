@@ -43,6 +43,7 @@ class Ground:
         self.peer = peer
         self.states: list[OnboardState] = []
         self.pose_on = True
+        self.health: str | None = None  # SLAM health carried by the pose (None: not SLAM)
         self.path: np.ndarray | None = None
         self.goal_id = 1
         self._stop = threading.Event()
@@ -59,7 +60,8 @@ class Ground:
                 self.bus.publish("pose/truth", Pose(
                     stamp=time.time(), position=tuple(self.peer.position_enu),
                     orientation=(0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)),
-                    velocity_mps=tuple(self.peer.velocity_enu)))
+                    velocity_mps=tuple(self.peer.velocity_enu), health=self.health,
+                    health_reason="too few correspondences" if self.health == "lost" else ""))
             if self.path is not None and k % 25 == 0:
                 self.bus.publish("path/local", Path(stamp=time.time(), waypoints=self.path,
                                                     source="local", goal_id=self.goal_id))
@@ -194,6 +196,23 @@ def test_pose_loss_zero_setpoints_then_land(rig) -> None:
     assert "pose lost" in next(s for s in ground.states if s.state == "FAILSAFE_LAND").reason
 
 
+def test_slam_lost_is_a_stale_pose_hold_then_land(rig) -> None:
+    # The estimate keeps coming, but says it lost track: the vehicle must not fly on it.
+    onboard, ground, peer, _stop, _th = rig()
+    ground.health = "tracking"
+    _take_off(onboard, ground, peer)
+    ground.path = np.array([[3.0, 0.0, 1.0]])
+    ground.command("start")
+    ground.wait_state("FLIGHT", 3.0)
+    time.sleep(0.5)
+    ground.health = "lost"
+    hold = ground.wait_state("FAILSAFE_HOLD", 2.0)
+    assert "pose stale" in hold.reason
+    ground.wait_state("FAILSAFE_LAND", 4.0)
+    assert wait_for(lambda: any(int(r.msg.command) == mav.MAV_CMD_NAV_LAND
+                                for r in peer.received("COMMAND_LONG")), 2.0)
+
+
 def test_stop_in_flight_commands_land(rig) -> None:
     onboard, ground, peer, stop, th = rig()
     _take_off(onboard, ground, peer)
@@ -317,6 +336,11 @@ def test_import_graph_is_base_only(env) -> None:
     code = (
         "import sys, services.onboard.service, services.onboard.cli, "
         "services.onboard.mavlink_link\n"
+        # The CLI validates its profile against the whole service registry, so every spec and
+        # params module is on the onboard's import path too.
+        "from services.registry import REGISTRY\n"
+        "from common.config import load_profile\n"
+        "load_profile('sim', catalog=REGISTRY)\n"
         f"bad = sorted(m for m in {GROUND_ONLY!r} if m in sys.modules)\n"
         "print(','.join(bad))\n"
     )

@@ -67,6 +67,7 @@ def _scan(i: int, n: int = 600, x: float = 0.0) -> Scan:
     pts = np.stack([r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)],
                    axis=1).astype(np.float32)
     return Scan(stamp=10.0 + i * 0.2, points=pts,
+                times_s=np.linspace(-0.2, 0.0, len(pts)).astype(np.float32),
                 sensor_pose=Transform(position=(x, 0.1 * i, 1.5)), sensor_model="test",
                 max_range_m=30.0, rings=(np.arange(n) % 16).astype(np.uint8), seq=i)
 

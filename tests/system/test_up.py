@@ -143,6 +143,37 @@ def _check_recording(run: Path, summary: dict) -> None:
         + res.stdout[-2000:])
 
 
+def _slam_summary(run_dir: Path) -> dict:
+    """The slam service's final figures (its last ``slam summary: {json}`` log line)."""
+    lines = [ln for ln in (run_dir / "logs" / "slam.log").read_text().splitlines()
+             if "slam summary: " in ln]
+    assert lines, "the slam service logged no summary"
+    return json.loads(lines[-1].split("slam summary: ", 1)[1])
+
+
+def test_sim_slam_short_mission(tmp_path: Path) -> None:
+    # Navigation, mapping and the onboard fly on pose/estimate; the simulator's truth only
+    # seeds SLAM at hand-off and measures its error.
+    run = tmp_path / "sim-slam"
+    sets = [*_mavlink_sets("world"),
+            "services.explorer.params.world_size_m=[8.0, 8.0]"]
+    res = _up("sim-slam", run, sets, "--speed", "0.5", "--max-wall-s", "600", timeout_s=720)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:] + _logs(run)
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["outcome"] == "complete", (summary, _logs(run))
+    assert summary["collisions"] == 0
+    assert summary["coverage"] >= 0.9, summary
+    traj = _tum(run)  # the estimate's trajectory: the profile's pose topic
+    assert traj[:, 3].max() > 1.0
+    slam = _slam_summary(run)
+    assert slam["scans"] > 100 and slam["error_samples"] > 100, slam
+    assert slam["health"].get("lost", 0) == 0, slam
+    # Estimate vs truth at every scan stamp, no alignment (the start pose is handed over).
+    assert slam["error_rmse_m"] < 0.10 and slam["error_max_m"] < 0.25, slam
+    _, occ = _octomap_cells(run / "map.bt")
+    assert len(occ) > 100  # the map, built from SLAM's de-skewed, estimate-posed scans
+
+
 def test_hil_short_mission_through_the_lab_stand_in(tmp_path: Path) -> None:
     run = tmp_path / "hil"
     cmd_port = free_port("udp")

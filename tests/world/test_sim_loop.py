@@ -48,6 +48,12 @@ def test_rates_in_sim_time() -> None:
     s = out["scan"][0]
     z = loop.vehicle.state.position[2]
     np.testing.assert_allclose(s.sensor_pose.position, [0, 0, z - 0.15], atol=1e-3)
+    # A sweep of a spinning sensor: per-point times over the 0.1 s before the stamp; at rest
+    # its motion is nil.
+    assert len(s.times_s) == len(s.points)
+    assert s.times_s.min() >= -0.1 - 1e-6 and s.times_s.max() < 0.0
+    assert np.linalg.norm(s.sensor_velocity_mps) < 0.05
+    assert np.linalg.norm(s.sensor_angular_velocity_radps) < 0.05
 
 
 def test_same_seed_same_scans() -> None:

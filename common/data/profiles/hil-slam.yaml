@@ -29,7 +29,10 @@ services:
   world:
     host: ground
     params: {scene: lab-pillars}
-  slam: {host: ground}
+  slam:
+    host: ground
+    # The mocap pose seeds the first estimate, then only measures its error.
+    params: {seed_from: mocap}
   mapper:
     host: ground
     # The lab's volume (8 x 6 x 3 m room): what the twin's LIDAR can see of the virtual scene.

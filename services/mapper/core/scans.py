@@ -66,8 +66,43 @@ def check_scan(points: object, position: npt.ArrayLike, orientation: npt.ArrayLi
 
 
 def scan_to_world(scan: Scan) -> tuple[np.ndarray, np.ndarray]:
-    """World points (N, 3) float64 and sensor origin (3,) of a scan (sensor FLU -> world ENU)."""
+    """World points (N, 3) float64 and sensor origin (3,) of a scan (sensor FLU -> world ENU).
+
+    Each point was measured in the sensor frame of its firing instant ``stamp + times_s``.
+    When the scan carries the sensor's sweep motion (``sensor_velocity_mps``, world, and
+    ``sensor_angular_velocity_radps``, sensor frame), every point is moved with the pose at its
+    own instant under that constant motion, ending before ``stamp``; without it (a real driver,
+    or a de-skewed scan whose times are zero) all points take ``sensor_pose``.  No-return points
+    keep their range from the origin, so de-skewing never brings one inside the sensor's range.
+    """
     R = quat_to_matrix(scan.sensor_pose.orientation)
     t = np.asarray(scan.sensor_pose.position, dtype=np.float64)
-    pts = np.asarray(scan.points, dtype=np.float64) @ R.T + t
+    local = np.asarray(scan.points, dtype=np.float64)
+    times = np.asarray(scan.times_s, dtype=np.float64)
+    v, w = scan.sensor_velocity_mps, scan.sensor_angular_velocity_radps
+    if v is None or w is None or len(local) == 0 or not np.any(times):
+        return local @ R.T + t, t
+    # Many points share a firing instant (16 channels at once): one rotation per instant.
+    uniq, inverse = np.unique(times, return_inverse=True)
+    rel = _rotvec_matrices(uniq[:, None] * np.asarray(w, dtype=np.float64)[None, :])
+    in_stamp = np.einsum("nij,nj->ni", rel[inverse], local)
+    offsets = times[:, None] * np.asarray(v, dtype=np.float64)[None, :]
+    pts = in_stamp @ R.T + t + offsets
+    norm = np.linalg.norm(local, axis=1)
+    far = norm >= float(scan.max_range_m)
+    if far.any():
+        d = pts[far] - t
+        pts[far] = t + d * (norm[far] / np.maximum(np.linalg.norm(d, axis=1), 1e-9))[:, None]
     return pts, t
+
+
+def _rotvec_matrices(rotvecs: np.ndarray) -> np.ndarray:
+    """(M, 3, 3) rotation matrices of (M, 3) rotation vectors (rad), Rodrigues' formula."""
+    theta = np.linalg.norm(rotvecs, axis=1)
+    small = theta < 1e-12
+    k = rotvecs / np.where(small, 1.0, theta)[:, None]
+    K = np.zeros((len(rotvecs), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
+    s, c = np.sin(theta)[:, None, None], (1.0 - np.cos(theta))[:, None, None]
+    return np.eye(3)[None] + s * K + c * (K @ K)

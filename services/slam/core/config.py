@@ -7,7 +7,10 @@ import math
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from services.slam.core.health import HealthThresholds
-from services.slam.core.imu import STANDARD_GRAVITY_MPS2
+
+#: Standard gravity, m/s^2.  Here rather than in ``imu`` so that loading the parameters (which
+#: every process does through the service registry) needs no scipy.
+STANDARD_GRAVITY_MPS2 = 9.80665
 
 
 class SlamParams(BaseModel):

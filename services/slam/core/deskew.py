@@ -162,8 +162,20 @@ class Trajectory:
         -------
         (N, 3) float64 m, sensor frame at ``stamp_s``.
         """
-        rel_r, rel_t = self.relative_poses(stamp_s, times_s)
-        return apply_relative_poses(points, rel_r, rel_t)
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        t = np.asarray(times_s, dtype=np.float64).reshape(-1)
+        if len(t) != len(p):
+            raise SensorError(f"de-skew needs one time a point: {len(p)} points, "
+                              f"{len(t)} times")
+        # One relative pose per firing instant (16 channels fire together), applied as
+        # matrices: indexing N scipy rotations costs ~10x the arithmetic itself.
+        uniq, inverse = np.unique(t, return_inverse=True)
+        r0, p0 = self.at([stamp_s])
+        ri, pi = self.at(stamp_s + uniq)
+        r0_inv = r0.inv()
+        rel_m = (r0_inv * ri).as_matrix()
+        rel_t = r0_inv.apply(pi - p0)
+        return np.einsum("nij,nj->ni", rel_m[inverse], p) + rel_t[inverse]
 
     def with_extrinsic(self, rotation: Rotation, translation: npt.ArrayLike) -> Trajectory:
         """The trajectory of a frame rigidly attached at ``(rotation, translation)`` in this one.

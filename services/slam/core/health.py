@@ -19,7 +19,6 @@ from enum import StrEnum
 
 import numpy as np
 import numpy.typing as npt
-from scipy.spatial import cKDTree
 
 log = logging.getLogger(__name__)
 
@@ -108,6 +107,10 @@ def assess_alignment(
     mc = np.asarray(map_covariances, dtype=np.float64).reshape(-1, 3, 3)
     if len(src) == 0 or len(mp) == 0:
         return AlignmentQuality(len(src), 0, float("inf"))
+    # scipy is a ground/slam dependency: importing it at module level would drag it into every
+    # process that loads the service registry (the onboard, which runs on base packages only).
+    from scipy.spatial import cKDTree
+
     world = src @ T[:3, :3].T + T[:3, 3]
     dist, idx = cKDTree(mp).query(world, k=1, distance_upper_bound=max_distance_m)
     inlier = np.isfinite(dist)

@@ -24,14 +24,12 @@ import numpy.typing as npt
 from scipy.spatial.transform import Rotation
 
 from common.errors import SensorError
+from services.slam.core.config import STANDARD_GRAVITY_MPS2
 from services.slam.core.deskew import Trajectory
 
 log = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
-
-#: Standard gravity, m/s^2.
-STANDARD_GRAVITY_MPS2 = 9.80665
 
 
 @dataclass(frozen=True)

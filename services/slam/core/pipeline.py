@@ -91,6 +91,7 @@ class _Trial:
     report: HealthReport = field(default_factory=HealthReport)
     n_corr: int = 0
     rms_m: float = float("nan")
+    lidar_trajectory: Trajectory | None = None
 
     @property
     def rms_sort(self) -> float:
@@ -195,6 +196,8 @@ class Slam:
                           else np.asarray(initial_velocity, dtype=np.float64).reshape(3))
         self._rate_body = np.zeros(3)  # constant-velocity model: body rate, rad/s
         self._rms_ref: float | None = None  # running residual of tracking scans, m
+        # Stamp and LIDAR-frame motion the last sweep was de-skewed with (deskew_last).
+        self._last_sweep: tuple[float, Trajectory | None] | None = None
 
     # ----------------------------------------------------------------- inputs
 
@@ -343,6 +346,7 @@ class Slam:
                              else 0.8 * self._rms_ref + 0.2 * best.rms_m)
         pred_rot, pred_pos = best.pred_rot, best.pred_pos
         n_corr, rms = best.n_corr, best.rms_m
+        self._last_sweep = (stamp_s, best.lidar_trajectory)
 
         if report.health is Health.LOST or result is None:
             new_R, new_p = pred_rot, pred_pos
@@ -397,9 +401,9 @@ class Slam:
         p = self.params
         pred_rot, pred_pos = _at(trajectory, stamp_s)
         trial = _Trial(label, pred_rot, pred_pos)
+        trial.lidar_trajectory = trajectory.with_extrinsic(self._R_bl, self._t_bl)
         if p.deskew and len(pts):
-            lidar_traj = trajectory.with_extrinsic(self._R_bl, self._t_bl)
-            pts = lidar_traj.deskew(pts, times, stamp_s)
+            pts = trial.lidar_trajectory.deskew(pts, times, stamp_s)
         if len(pts) < self._thresholds.min_points:
             trial.report = classify(self._thresholds, len(pts), None)
             return trial
@@ -469,6 +473,33 @@ class Slam:
         if self._imu is not None and self.params.use_imu:
             self._velocity = self._imu.state.velocity.copy()
         self._rotation, self._position = R, p
+
+    def deskew_last(self, points: npt.ArrayLike, times_s: npt.ArrayLike) -> FloatArray:
+        """Points of the last sweep :meth:`step` processed, in the LIDAR frame at its stamp.
+
+        De-skewed with the intra-sweep motion that step chose (relative to the stamp, so the
+        registered pose at the stamp places them in the world), or unchanged when de-skewing is
+        off or no sweep was processed yet.
+
+        Parameters
+        ----------
+        points
+            (N, 3) m, LIDAR frame at each point's firing instant (any subset of the sweep,
+            no-return points included).
+        times_s
+            (N,) s, firing instants relative to the sweep's stamp.
+
+        Returns
+        -------
+        (N, 3) float64 m, LIDAR frame at the stamp.
+        """
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        if self._last_sweep is None or not self.params.deskew or len(pts) == 0:
+            return pts.copy()
+        stamp_s, trajectory = self._last_sweep
+        if trajectory is None:
+            return pts.copy()
+        return trajectory.deskew(pts, np.asarray(times_s, dtype=np.float64), stamp_s)
 
     @property
     def map_points(self) -> FloatArray:

@@ -16,10 +16,21 @@ Models
     cover the whole horizon.  The paper quotes 0.5 deg azimuth; 180 positions at 0.5 deg would
     sweep only a quarter turn and leave half the horizon unseen, so we keep the paper's point
     count and full coverage and make the step a parameter (``slipring_step_deg``).  A full 3D
-    sweep takes 180 lines at 40 Hz = 4.5 s (0.222 Hz); the scan is taken at one pose.
+    sweep takes 180 lines at 40 Hz = 4.5 s (0.222 Hz).
 ``generic``
     ``channels`` elevations spread evenly over ``vertical_fov_deg``, azimuths every
     ``horizontal_resolution_deg`` over ``horizontal_fov_deg`` centred on +x.
+
+Sweeps
+------
+Each ray has a firing instant within the sweep (:attr:`SensorModel.fire_s`: VLP-16 and generic
+by azimuth, 1800 firings of 16 channels; the slip ring by fan position, then by beam within the
+fan's 25 ms turn).  :meth:`Lidar.sweep` casts every ray from the sensor pose at its own firing
+instant (one pose per distinct instant, interpolated from a
+:class:`~services.world.core.trajectory.PoseTrack`; all rays go to Embree in one batch) and
+returns each point in the sensor frame *of its firing instant*: the motion distortion of a real
+spinning sensor.  The sweep ends at its stamp, so the per-point offsets lie in
+``[-period, 0)``; ``sensor_pose`` is the pose at the stamp.
 
 Returns
 -------
@@ -66,6 +77,8 @@ class SensorModel:
     rate_hz : scans per second.
     range_noise_m : standard deviation of the Gaussian range noise (m).
     dropout_prob : probability that a ray returns nothing at all.
+    fire_s : (R,) float64 firing instant of each ray after the sweep's start, s, in
+        ``[0, 1 / rate_hz)``; ``None``: all at once.
     """
 
     name: str
@@ -77,6 +90,7 @@ class SensorModel:
     range_noise_m: float
     dropout_prob: float
     info: dict[str, Any] = field(default_factory=dict)
+    fire_s: npt.NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
         if self.dirs.ndim != 2 or self.dirs.shape[1] != 3 or len(self.dirs) == 0:
@@ -91,7 +105,24 @@ class SensorModel:
             raise SensorError(f"sensor {self.name}: rate_hz must be > 0")
         if self.range_noise_m < 0 or not 0 <= self.dropout_prob < 1:
             raise SensorError(f"sensor {self.name}: range_noise_m >= 0 and 0 <= dropout_prob < 1")
+        if self.fire_s is None:
+            self.fire_s = np.zeros(len(self.dirs))
+        self.fire_s = np.asarray(self.fire_s, dtype=np.float64).reshape(-1)
+        if len(self.fire_s) != len(self.dirs) or not np.isfinite(self.fire_s).all() or (
+                self.fire_s.min() < 0 or self.fire_s.max() >= self.period_s):
+            raise SensorError(f"sensor {self.name}: fire_s must be (R,) in [0, period)")
         self._dirs32 = np.ascontiguousarray(self.dirs, dtype=np.float32)
+        # Rays fire in groups (16 VLP-16 channels at once): poses are interpolated per group.
+        self._fire_groups, self._fire_index = np.unique(self.fire_s, return_inverse=True)
+
+    @property
+    def period_s(self) -> float:
+        """Sweep period, s."""
+        return 1.0 / self.rate_hz
+
+    def times_s(self) -> npt.NDArray[np.float64]:
+        """(R,) firing instant of each ray relative to the sweep's end (its stamp), s."""
+        return self.fire_s - self.period_s
 
     @property
     def rays(self) -> int:
@@ -231,7 +262,20 @@ def make_sensor(params: Any) -> SensorModel:
         dirs, rings = generic_pattern(ch, (float(vf[0]), float(vf[1])), hf, hr)
         info = {"channels": ch, "elevation_deg": vf, "horizontal_fov_deg": hf,
                 "azimuth_step_deg": hr}
-    return SensorModel(name=model, dirs=dirs, rings=rings, info=info, **d)
+    period = 1.0 / d["rate_hz"]
+    if model == "hokuyo-slipring":
+        # Fan positions one after the other, each a 25 ms turn of the UTM-30LX mirror (1440
+        # steps of 0.25 deg a turn, the 1081 beams being the first 270 deg of it).
+        line = period / pos
+        beam = np.arange(1081) * (0.25 / 360.0) * line
+        fire = (np.arange(pos)[:, None] * line + beam[None, :]).ravel()
+    else:
+        # Azimuth-major patterns: every channel of one azimuth fires at once.
+        per_az = dirs.shape[0] // int(info.get("channels", 16))
+        fov = float(info.get("horizontal_fov_deg", 360.0))
+        fire = np.repeat(np.arange(per_az) / per_az * period * (fov / 360.0),
+                         int(info.get("channels", 16)))
+    return SensorModel(name=model, dirs=dirs, rings=rings, info=info, fire_s=fire, **d)
 
 
 # --------------------------------------------------------------------------- ray casting
@@ -353,11 +397,32 @@ class Lidar:
         self.rng = rng
         self.scans = 0
 
+    def _returns(self, dist: npt.NDArray[np.float64]
+                 ) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.float64]]:
+        """Noise, no-return points and dropouts of cast distances (R,) m.
+
+        Returns
+        -------
+        keep : (R,) rays that make a point; rng_m : (R,) their range, m.
+        """
+        m = self.model
+        hit = np.isfinite(dist)
+        rng_m = np.where(hit, dist, m.max_range_m * NO_RETURN_SCALE)
+        if m.range_noise_m > 0:
+            noisy = rng_m + self.rng.normal(0.0, m.range_noise_m, size=len(rng_m))
+            # Noise must not turn a hit into a "no return" nor flip it behind the sensor.
+            noisy = np.clip(noisy, 0.0, m.max_range_m * (1.0 - 1e-6))
+            rng_m = np.where(hit, noisy, rng_m)
+        keep = ~(hit & (rng_m < m.min_range_m))
+        if m.dropout_prob > 0:
+            keep &= self.rng.random(len(rng_m)) >= m.dropout_prob
+        return keep, rng_m
+
     def scan(
         self, position: npt.ArrayLike, orientation: npt.ArrayLike
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.uint8]]:
-        """One sweep from the sensor pose ``position`` (3,) m and ``orientation`` (4,) xyzw
-        (sensor frame -> world, ENU).
+        """One sweep from a still sensor at ``position`` (3,) m and ``orientation`` (4,) xyzw
+        (sensor frame -> world, ENU); :meth:`sweep` for a moving one.
 
         Returns
         -------
@@ -375,16 +440,59 @@ class Lidar:
             raise SensorError(f"scan orientation: {exc}") from exc
         world_dirs = m._dirs32 @ R.T.astype(np.float32)
         dist = self.caster.cast(p, world_dirs, m.max_range_m)
-        hit = np.isfinite(dist)
-        rng_m = np.where(hit, dist, m.max_range_m * NO_RETURN_SCALE)
-        if m.range_noise_m > 0:
-            noisy = rng_m + self.rng.normal(0.0, m.range_noise_m, size=len(rng_m))
-            # Noise must not turn a hit into a "no return" nor flip it behind the sensor.
-            noisy = np.clip(noisy, 0.0, m.max_range_m * (1.0 - 1e-6))
-            rng_m = np.where(hit, noisy, rng_m)
-        keep = ~(hit & (rng_m < m.min_range_m))
-        if m.dropout_prob > 0:
-            keep &= self.rng.random(len(rng_m)) >= m.dropout_prob
+        keep, rng_m = self._returns(dist)
         pts = (m.dirs[keep] * rng_m[keep, None]).astype(np.float32)
         self.scans += 1
         return pts, m.rings[keep]
+
+    def sweep(self, track: Any, stamp_s: float) -> Sweep:
+        """One sweep ending at ``stamp_s``, each ray cast from the pose at its firing instant.
+
+        Parameters
+        ----------
+        track : a :class:`~services.world.core.trajectory.PoseTrack` of the sensor (sensor ->
+            world) covering ``[stamp_s - period, stamp_s]`` (held constant beyond its span).
+        stamp_s : end of the sweep, s.
+
+        Returns
+        -------
+        The :class:`Sweep`: points in the sensor frame of their firing instants.
+        """
+        m = self.model
+        times = m.times_s()
+        pos_g, rot_g = track.at(stamp_s + (m._fire_groups - m.period_s))
+        idx = m._fire_index
+        mats = rot_g.as_matrix().astype(np.float32)
+        world_dirs = np.einsum("rij,rj->ri", mats[idx], m._dirs32)
+        dist = self.caster.cast(pos_g[idx], world_dirs, m.max_range_m)
+        keep, rng_m = self._returns(dist)
+        pts = (m.dirs[keep] * rng_m[keep, None]).astype(np.float32)
+        p_end, r_end = track.at([stamp_s])
+        v, w = track.mean_motion(stamp_s - m.period_s, stamp_s)
+        self.scans += 1
+        return Sweep(points=pts, rings=m.rings[keep], times_s=times[keep].astype(np.float32),
+                     position=p_end[0], orientation=r_end.as_quat()[0], velocity_mps=v,
+                     angular_velocity_radps=w)
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """One LIDAR sweep as a spinning sensor delivers it.
+
+    Attributes
+    ----------
+    points : (N, 3) float32 m, each in the sensor frame (FLU) at its firing instant.
+    rings : (N,) uint8 channel of each point.
+    times_s : (N,) float32 s, firing instant relative to the sweep's end (the stamp), <= 0.
+    position, orientation : (3,) m and (4,) xyzw, sensor pose (sensor -> world) at the stamp.
+    velocity_mps : (3,) m/s, mean velocity of the sensor origin over the sweep, world frame.
+    angular_velocity_radps : (3,) rad/s, mean angular velocity over the sweep, sensor frame.
+    """
+
+    points: npt.NDArray[np.float32]
+    rings: npt.NDArray[np.uint8]
+    times_s: npt.NDArray[np.float32]
+    position: npt.NDArray[np.float64]
+    orientation: npt.NDArray[np.float64]
+    velocity_mps: npt.NDArray[np.float64]
+    angular_velocity_radps: npt.NDArray[np.float64]
