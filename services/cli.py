@@ -239,6 +239,8 @@ _mount_optional("services.deploy.cli", "deploy", "Deploy the onboard service to 
 _mount_optional("services.supervisor.cli", "up", "Start a profile's services and supervise them.")
 _mount_optional("services.supervisor.cli", "demo", "Run the main job: explore a forest in sim.")
 _mount_optional("services.supervisor.cli", "record", "Record every topic into an MCAP file.")
+_mount_optional("services.supervisor.cli", "evaluate",
+                "Judge a run's estimated trajectory and map against truth (evo).")
 _mount_optional("services.supervisor.cli", "replay",
                 "Replay an MCAP recording on the bus, or one service offline.")
 

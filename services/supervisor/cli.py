@@ -1,4 +1,4 @@
-"""CLI of the supervisor: ``flexhil up``, ``demo``, ``record`` and ``replay``."""
+"""CLI of the supervisor: ``flexhil up``, ``demo``, ``record``, ``replay`` and ``evaluate``."""
 
 from __future__ import annotations
 
@@ -374,3 +374,36 @@ def replay(
         fail(str(exc), 1)
         return
     console.print_json(json.dumps(result))
+
+
+# ---------------------------------------------------------------------------- evaluate
+
+
+def evaluate(
+    run_dir: Annotated[Path, typer.Argument(help="a run directory with trajectory_est.tum and "
+                                            "trajectory_gt.tum (a flexhil up/demo run)")],
+    no_map: Annotated[bool, typer.Option(
+        "--no-map", help="skip map_agreement (it rebuilds the truth map from flight.mcap)")]
+        = False,
+    log_level: LogLevelOpt = "WARNING",
+) -> None:
+    """Judge a run's estimate against truth: APE/RPE with evo, map agreement, a plot."""
+    setup_logging(log_level)
+    try:
+        from services.supervisor.accuracy import evaluate_run
+    except ImportError as exc:
+        fail(f"evaluate needs the ground extra ({exc}): pip install 'flexhil[ground]'", 3)
+        return
+    try:
+        with Progress(TextColumn("truth map"), BarColumn(), TextColumn("{task.completed}/"
+                      "{task.total} sweeps"), TimeElapsedColumn(), console=console,
+                      transient=True, disable=no_map or not console.is_terminal) as bar:
+            task = bar.add_task("map", total=None)
+            m = evaluate_run(run_dir, with_map=not no_map,
+                             progress=lambda done, total: bar.update(task, completed=done,
+                                                                     total=total))
+    except FlexhilError as exc:
+        fail(str(exc), 1)
+        return
+    console.print_json(json.dumps(m))
+    console.print(f"plot: {Path(run_dir) / 'evaluation.png'}")

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
-from common.errors import SupervisorError
+from common.errors import FlexhilError, SupervisorError
 from common.messages import Event, MapSnapshot
 from services.supervisor.evaluate import ground_truth_coverage
 from services.supervisor.recorder import Recorder
@@ -63,7 +63,7 @@ def run_mission(
     ``max_wall_s``.
     """
     ui = ui or NullUI()
-    rec = Recorder(sup.profile.pose_topic, run_dir)
+    rec = Recorder(sup.profile.pose_topic, run_dir, truth_topic_of(sup.profile.enabled_services()))
     sup.listeners.append(rec.on_traffic)
     outcome = "stopped"
     snap: MapSnapshot | None = None
@@ -128,6 +128,8 @@ def run_mission(
         sup.shutdown()
     if sup.record_path is not None and summary:
         summary = _add_recording(summary, sup, Path(run_dir))
+    if rec.truth_topic is not None and summary:
+        summary = _add_evaluation(summary, Path(run_dir))
     return MissionResult(outcome, summary, Path(run_dir), snap)
 
 
@@ -155,6 +157,30 @@ def _add_recording(summary: dict[str, Any], sup: Supervisor, run_dir: Path) -> d
                  sum(st.get("written", {}).values()))  # type: ignore[union-attr]
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+def truth_topic_of(services: list[str]) -> str:
+    """What an estimate is judged against: the motion capture when there is one, else the
+    simulator's truth."""
+    return "pose/mocap" if "mocap" in services else "pose/truth"
+
+
+def _add_evaluation(summary: dict[str, Any], run_dir: Path) -> dict[str, Any]:
+    """Score the estimate against truth (:mod:`services.supervisor.accuracy`) into the summary.
+
+    Best effort: a run whose estimate cannot be scored (evo missing, no overlap) still has its
+    files; the reason goes into ``summary.json``.
+    """
+    try:
+        from services.supervisor.accuracy import evaluate_run
+
+        evaluate_run(run_dir)
+        return json.loads((run_dir / "summary.json").read_text())
+    except (FlexhilError, ImportError, OSError, ValueError) as exc:
+        log.warning("estimate not evaluated: %s", exc)
+        summary["evaluation_error"] = str(exc)
+        (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+        return summary
 
 
 def _land(sup: Supervisor, timeout_s: float = 30.0) -> bool:

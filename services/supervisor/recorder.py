@@ -1,6 +1,8 @@
 """Record a mission from the bus and write the run directory.
 
 Files: ``trajectory.tum`` (TUM: ``t x y z qx qy qz qw``, as evo reads), ``coverage.csv``,
+with an estimated pose also ``trajectory_est.tum`` (every estimate) and ``trajectory_gt.tum``
+(the truth it is judged against, full rate),
 ``paths.npz`` (planned and reactive paths), ``map.bt`` (the mapper's snapshot), ``summary.json``
 (``coverage``, ``flight_time_s``, ``path_length_m``, ``collisions``, ``wall_time_s`` and more).
 """
@@ -44,13 +46,19 @@ class Recording:
     explore_done: bool = False
     airborne_since: float | None = None
     flight_time_s: float = 0.0
+    estimates: list[tuple[float, ...]] = field(default_factory=list)
+    truth: list[tuple[float, ...]] = field(default_factory=list)
+    lost_s: float = 0.0
+    last_estimate: tuple[float, bool] | None = None  # (stamp, lost)
 
 
 class Recorder:
     """Listens to raw traffic (``on_traffic(topic, payload)``) and writes the run files."""
 
-    def __init__(self, pose_topic: str, run_dir: Path) -> None:
+    def __init__(self, pose_topic: str, run_dir: Path, truth_topic: str | None = None) -> None:
         self.pose_topic = pose_topic
+        # With an estimate, truth is recorded too (never used by navigation) to judge it.
+        self.truth_topic = truth_topic if pose_topic == "pose/estimate" else None
         self.run_dir = Path(run_dir)
         self.rec = Recording()
         self._lock = threading.Lock()
@@ -66,9 +74,21 @@ class Recorder:
 
     def _handle(self, topic: str, payload: bytes) -> None:
         r = self.rec
+        if topic == self.truth_topic:
+            p = decode(payload, Pose)
+            if p.tracking_valid:
+                with self._lock:
+                    r.truth.append((p.stamp, *p.position, *p.orientation))
+            return
         if topic == self.pose_topic:
             p = decode(payload, Pose)
             with self._lock:
+                if self.truth_topic is not None:
+                    lost = p.health == "lost"
+                    if r.last_estimate is not None and r.last_estimate[1]:
+                        r.lost_s += max(0.0, p.stamp - r.last_estimate[0])
+                    r.last_estimate = (p.stamp, lost)
+                    r.estimates.append((p.stamp, *p.position, *p.orientation))
                 # Keep ~20 Hz: enough for the report and TUM, small files at 240 Hz mocap.
                 if not r.poses or p.stamp - r.poses[-1][0] >= 0.05:
                     r.poses.append((p.stamp, *p.position, *p.orientation))
@@ -152,9 +172,12 @@ class Recorder:
             flight = r.flight_time_s
             if r.airborne_since is not None:
                 flight += r.sim_time_s - r.airborne_since
-        with (self.run_dir / "trajectory.tum").open("w") as f:
-            for p in poses:
-                f.write(" ".join(f"{v:.6f}" for v in p) + "\n")
+        _write_tum(self.run_dir / "trajectory.tum", poses)
+        if self.truth_topic is not None:
+            with self._lock:
+                est, gt, lost_s = list(r.estimates), list(r.truth), r.lost_s
+            _write_tum(self.run_dir / "trajectory_est.tum", est)
+            _write_tum(self.run_dir / "trajectory_gt.tum", gt)
         with (self.run_dir / "coverage.csv").open("w") as f:
             f.write("stamp_s,coverage,candidates\n")
             for t, c, n in cov:
@@ -178,6 +201,16 @@ class Recorder:
             "states": [s[1] for s in r.states],
             "collision_events": r.collisions[:20],
         }
+        if self.truth_topic is not None:
+            summary["slam_lost_s"] = round(lost_s, 3)
+            summary["truth_topic"] = self.truth_topic
         summary.update(extra or {})
         (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
         return summary
+
+
+def _write_tum(path: Path, poses: list[tuple[float, ...]]) -> None:
+    """Rows ``t x y z qx qy qz qw``, as evo and the TUM tools read them."""
+    with path.open("w") as f:
+        for p in poses:
+            f.write(" ".join(f"{v:.6f}" for v in p) + "\n")

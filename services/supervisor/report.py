@@ -41,6 +41,7 @@ def write_report(
     tree_tops: np.ndarray | None = None,
     trunks: np.ndarray | None = None,
     summary: dict[str, Any] | None = None,
+    truth: np.ndarray | None = None,
 ) -> Path:
     """Draw the three views into ``path`` (PNG).
 
@@ -58,6 +59,9 @@ def write_report(
         (T, 3) rows ``x, y, crown_radius`` drawn as black discs (paper Fig. 4a).
     trunks
         (R, 3) rows ``x, y, radius`` of trunks for the paths view.
+    truth
+        (N, 3) true positions, m, ENU, when ``trajectory`` is an estimate (SLAM): drawn with
+        it, and the title gives the estimate's error.
     """
     import matplotlib
 
@@ -73,6 +77,8 @@ def write_report(
                   f"{summary.get('flight_time_s', 0):.0f} s, path "
                   f"{summary.get('path_length_m', 0):.0f} m, collisions "
                   f"{summary.get('collisions', 0)}")
+        if summary.get("ate_rmse_m") is not None:
+            title += f", ATE {summary['ate_rmse_m'] * 100:.1f} cm"
     fig.suptitle(title, fontsize=13)
     traj = np.asarray(trajectory).reshape(-1, 3)
     occ = np.asarray(occupied).reshape(-1, 3)
@@ -126,7 +132,11 @@ def write_report(
         axp.plot(g[:, 0], g[:, 1], color="tab:blue", lw=0.8, alpha=0.5,
                  label="reactive (local)" if i == 0 else None)
     if len(traj):
-        axp.plot(traj[:, 0], traj[:, 1], color="tab:green", lw=1.8, label="flown")
+        axp.plot(traj[:, 0], traj[:, 1], color="tab:green", lw=1.8,
+                 label="flown (estimate)" if truth is not None else "flown")
+    if truth is not None and len(truth):
+        tr = np.asarray(truth).reshape(-1, 3)
+        axp.plot(tr[:, 0], tr[:, 1], color="black", lw=1.0, ls="--", label="flown (truth)")
     axp.set_xlim(extent[0], extent[1])
     axp.set_ylim(extent[2], extent[3])
     axp.set_aspect("equal")
@@ -175,5 +185,12 @@ def report_from_run(run_dir: Path, profile: Any, snapshot: Any, summary: dict[st
         except Exception as exc:  # best effort: the top view then shows occupied cells only
             log.warning("cannot read free cells from the snapshot: %s", exc)
     res = snapshot.resolution_m if snapshot is not None else 0.1
+    truth = None
+    gt_file = run_dir / "trajectory_gt.tum"
+    if gt_file.is_file():
+        try:
+            truth = np.loadtxt(gt_file, ndmin=2)[:, 1:4]
+        except ValueError as exc:  # best effort, as above
+            log.warning("report without the true path: %s", exc)
     return write_report(run_dir / "report.png", traj, gl, lc, occ, free, res, lo, hi, tops,
-                        trunks, summary)
+                        trunks, summary, truth)

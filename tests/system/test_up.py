@@ -170,6 +170,16 @@ def test_sim_slam_short_mission(tmp_path: Path) -> None:
     assert slam["health"].get("lost", 0) == 0, slam
     # Estimate vs truth at every scan stamp, no alignment (the start pose is handed over).
     assert slam["error_rmse_m"] < 0.10 and slam["error_max_m"] < 0.25, slam
+    # flexhil evaluate's figures (evo, from the recorded TUM files) agree with the service's
+    # own: two computations of one error, one of them the field's tool.
+    assert (run / "trajectory_est.tum").is_file() and (run / "trajectory_gt.tum").is_file()
+    assert summary["ate_unaligned_rmse_m"] == pytest.approx(slam["error_rmse_m"], abs=0.02), (
+        summary, slam)
+    assert summary["ate_rmse_m"] <= summary["ate_unaligned_rmse_m"] + 1e-3
+    assert summary["rpe_trans_pct"] is not None and summary["rpe_trans_pct"] < 10.0
+    assert summary["map_agreement"] >= 0.9, summary
+    assert summary["slam_lost_s"] == 0.0
+    assert (run / "evaluation.png").is_file()
     _, occ = _octomap_cells(run / "map.bt")
     assert len(occ) > 100  # the map, built from SLAM's de-skewed, estimate-posed scans
 
