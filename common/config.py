@@ -111,6 +111,21 @@ class MissionConfig(BaseModel):
     max_duration_s: float = Field(600.0, gt=0, description="mission deadline (session clock)")
 
 
+class MavlinkSigningConfig(BaseModel):
+    """MAVLink 2 signing between the onboard and the autopilot (one key, both ends)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    enabled: bool = Field(
+        False, description="sign MAVLink and refuse unsigned or wrongly signed messages "
+        "(onboard, simulated autopilot, lab stand-in); on in hil, hil-slam and autonomous"
+    )
+    key_file: str | None = Field(
+        None, description="the 32-byte key (64 hex digits, mode 0600); default "
+        "$XDG_CONFIG_HOME/flexhil/security/<profile>/mavlink.key"
+    )
+
+
 class Profile(BaseModel):
     """A whole-system configuration (one of the five, or a user's own file)."""
 
@@ -125,6 +140,7 @@ class Profile(BaseModel):
     zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
     hosts: dict[str, HostConfig] = Field(default_factory=dict)
     mission: MissionConfig = Field(default_factory=MissionConfig)
+    mavlink_signing: MavlinkSigningConfig = Field(default_factory=MavlinkSigningConfig)
     services: dict[str, ServiceEntry] = Field(default_factory=dict)
     # The catalog the profile was validated against (service names, parameter models).
     _catalog: Catalog | None = PrivateAttr(default=None)

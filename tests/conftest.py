@@ -64,9 +64,14 @@ def pytest_sessionstart(session: pytest.Session) -> None:
     """Compile numba kernels once, into their on-disk cache, before any test starts a service.
 
     Services started as subprocesses then load the cached machine code instead of compiling
-    inside their start-up deadlines.
+    inside their start-up deadlines.  Security material a test creates (the MAVLink signing
+    key of ``flexhil up --profile hil``) goes to a per-session ``XDG_CONFIG_HOME``, never into
+    the user's own ``~/.config``.
     """
     import importlib
+    import tempfile
+
+    os.environ["XDG_CONFIG_HOME"] = tempfile.mkdtemp(prefix="flexhil-test-config-")
 
     for module in ("services.vehicle.core.control", "services.occupancy"):
         try:

@@ -73,9 +73,12 @@ def build_server(params: Params, emulator: MotiveEmulator) -> NatNetServer:
 
 
 class Lab:
-    """The drone and the static bodies; :meth:`poses` is the streamer's thread-safe source."""
+    """The drone and the static bodies; :meth:`poses` is the streamer's thread-safe source.
 
-    def __init__(self, params: Params) -> None:
+    ``signing_key``: the drone's autopilot signs MAVLink and ignores unsigned commands.
+    """
+
+    def __init__(self, params: Params, signing_key: bytes | None = None) -> None:
         self.params = params
         self._lock = threading.Lock()
         self.vehicle = None
@@ -92,7 +95,7 @@ class Lab:
             from services.vehicle.api import SimVehicle
 
             self.vehicle = SimVehicle(params.vehicle, np.array(p0), params.start_yaw_rad,
-                                      mavlink=True)
+                                      mavlink=True, signing_key=signing_key)
             self._update_from_vehicle()
 
     def _update_from_vehicle(self) -> None:
@@ -143,7 +146,12 @@ def run(ctx: ServiceContext) -> None:
     clock = ctx.clock if ctx.profile.clock == "wall" else WallClock()
     if ctx.profile.clock != "wall":
         log.warning("labsim stands in for real hardware: it runs on the wall clock")
-    lab = Lab(params)
+    key = None
+    if params.vehicle_enabled:
+        from services.protocols.mavlink_signing import profile_key
+
+        key = profile_key(ctx.profile)
+    lab = Lab(params, signing_key=key)
     emulator = build_emulator(params, seed=ctx.profile.seed)
     server = build_server(params, emulator)
     streamer = MotiveStreamer(server, emulator, lab.poses)

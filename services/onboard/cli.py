@@ -13,7 +13,7 @@ from services.onboard.spec import SPEC
 def _options(
     mavlink: Annotated[
         str | None,
-        typer.Option("--mavlink", help="MAVLink connection, e.g. udpin:0.0.0.0:14540 or "
+        typer.Option("--mavlink", help="MAVLink connection, e.g. udpin:127.0.0.1:14540 or "
                      "/dev/ttyUSB0,921600 (default: the profile's)"),
     ] = None,
     autopilot: Annotated[

@@ -18,6 +18,15 @@ Protocols:
   (ArduPilot does not climb on velocity setpoints from the ground); velocity setpoints are held
   back until the take-off reached 90 % of its height.  Land: mode LAND (9).
 
+Trust: the first valid autopilot HEARTBEAT (signed, when signing is on) pins the autopilot's
+system/component id and, on UDP, its address; from then on every message from another id is
+ignored (``stats.foreign_rx``) and every datagram from another address is dropped by the
+transport (``stats.foreign_datagrams``), so a forged HEARTBEAT, COMMAND_ACK or
+EXTENDED_SYS_STATE from another socket changes nothing.  With a signing key
+(:mod:`services.protocols.mavlink_signing`) everything we send is signed and every unsigned or
+wrongly signed message is dropped before it is read (``stats.unsigned_rx``,
+``stats.bad_signature_rx``).  Rejections are logged (the first ten, then every hundredth).
+
 Frames: the service speaks ENU/FLU; this module converts to NED/FRD for the wire
 (``x_ned = y_enu``, ``y_ned = x_enu``, ``z_ned = -z_enu``; yaw rate sign flips) with
 :mod:`common.geometry`.  The PX4/ArduPilot mode numbers are :mod:`services.protocols.px4`'s, the
@@ -45,6 +54,12 @@ from common.geometry import enu_to_ned, euler_ned_frd
 from services.onboard.core.connection import parse_connection
 from services.onboard.core.machine import AutopilotIn
 from services.onboard.transport import Transport, open_transport
+from services.protocols.mavlink_signing import (
+    SignedMAVLink,
+    enable_signing,
+    is_signature_reject,
+    refresh_timestamp,
+)
 from services.protocols.px4 import (
     APM_GUIDED,
     APM_LAND,
@@ -96,6 +111,10 @@ class LinkStats:
     vision_tx: int = 0
     acks_rx: int = 0
     bad_packets: int = 0
+    unsigned_rx: int = 0
+    bad_signature_rx: int = 0
+    foreign_rx: int = 0
+    foreign_datagrams: int = 0
     send_errors: int = 0
     last_setpoint_wall: float = 0.0
 
@@ -117,12 +136,15 @@ class MavlinkLink:
         Deadline per COMMAND_ACK and tries per command.
     mute_telemetry
         Ask the autopilot to stop the streams in :data:`MUTED_STREAMS` on this link.
+    signing_key, signing_link_id
+        MAVLink 2 signing: the shared 32-byte key (None: unsigned) and our link id.
     """
 
     def __init__(self, connection: str, autopilot: str = "px4", source_system: int = 1,
                  source_component: int = 191, heartbeat_rate_hz: float = 1.0,
                  heartbeat_timeout_s: float = 3.0, ack_timeout_s: float = 1.5,
-                 retries: int = 3, mute_telemetry: bool = True) -> None:
+                 retries: int = 3, mute_telemetry: bool = True,
+                 signing_key: bytes | None = None, signing_link_id: int = 0) -> None:
         if autopilot not in ("px4", "ardupilot"):
             raise ConfigError(f"autopilot must be px4 or ardupilot, got {autopilot!r}")
         parse_connection(connection)  # fail early on a malformed string
@@ -139,10 +161,15 @@ class MavlinkLink:
         self._writer = MessageWriter()
         # Separate encoder and parser objects: sending (any thread, under _send_lock) and
         # parsing (rx thread) then share no state.
-        self._enc = mav.MAVLink(self._writer, srcSystem=source_system,
-                                srcComponent=source_component)
-        self._parser = mav.MAVLink(None)
+        self._enc = SignedMAVLink(self._writer, srcSystem=source_system,
+                                  srcComponent=source_component)
+        self._parser = SignedMAVLink(None)
         self._parser.robust_parsing = True
+        self.signed = signing_key is not None
+        if signing_key is not None:
+            enable_signing(self._enc, signing_key, link_id=signing_link_id)
+            enable_signing(self._parser, signing_key, sign_outgoing=False)
+        self._bad_sig_seen = 0
         self.mute_telemetry = mute_telemetry
         self._send_lock = threading.Lock()
         self._cond = threading.Condition()
@@ -150,7 +177,9 @@ class MavlinkLink:
         self._threads: list[threading.Thread] = []
         self._actions: queue.Queue[tuple[str, dict[str, Any]]] = queue.Queue(maxsize=16)
         self._t0 = time.monotonic()
-        # autopilot state (guarded by _cond)
+        # autopilot state (guarded by _cond); _pinned: its (system, component), fixed by the
+        # first valid HEARTBEAT
+        self._pinned: tuple[int, int] | None = None
         self._target_system = 0
         self._target_component = 0
         self._hb_mono: float | None = None
@@ -178,7 +207,8 @@ class MavlinkLink:
             t = threading.Thread(target=fn, name=name, daemon=True)
             t.start()
             self._threads.append(t)
-        log.info("MAVLink link %s open (%s)", self.connection, self.autopilot)
+        log.info("MAVLink link %s open (%s%s)", self.connection, self.autopilot,
+                 ", signed" if self.signed else ", unsigned")
         return self
 
     def close(self) -> None:
@@ -251,6 +281,7 @@ class MavlinkLink:
             return False
         try:
             with self._send_lock:
+                refresh_timestamp(self._enc)
                 getattr(self._enc, fn_name)(*args)
             return True
         except Exception as exc:  # OSError from the socket/serial, struct errors from values
@@ -326,6 +357,7 @@ class MavlinkLink:
             if failing:
                 log.info("MAVLink receive works again")
                 failing = False
+            self.stats.foreign_datagrams = tr.foreign_datagrams
             if not data:
                 continue
             try:
@@ -341,22 +373,65 @@ class MavlinkLink:
                     self.stats.bad_packets += 1
                     log.warning("MAVLink %s rejected: %s", msg.get_type(), exc)
 
+    def _signature_reject(self) -> None:
+        bad = self._parser.bad_signatures
+        if bad > self._bad_sig_seen:
+            self._bad_sig_seen = bad
+            self.stats.bad_signature_rx += 1
+            what = "wrongly signed (other key or replayed)"
+        else:
+            self.stats.unsigned_rx += 1
+            what = "unsigned"
+        n = self.stats.unsigned_rx + self.stats.bad_signature_rx
+        if n <= 10 or n % 100 == 0:
+            log.warning("MAVLink signing: %s message ignored (%d unsigned, %d wrongly signed so "
+                        "far)", what, self.stats.unsigned_rx, self.stats.bad_signature_rx)
+
+    def _foreign(self, kind: str, src: tuple[int, int]) -> None:
+        self.stats.foreign_rx += 1
+        n = self.stats.foreign_rx
+        if n <= 10 or n % 100 == 0:
+            log.warning("MAVLink %s from %d/%d ignored: the autopilot is %d/%d (%d foreign "
+                        "messages so far)", kind, src[0], src[1], *(self._pinned or (0, 0)), n)
+
+    def _pin(self, msg: Any) -> bool:
+        """Pin the autopilot on its first valid HEARTBEAT; False if ``msg`` is none."""
+        if msg.type in (mav.MAV_TYPE_GCS, mav.MAV_TYPE_ONBOARD_CONTROLLER) or \
+                msg.autopilot == mav.MAV_AUTOPILOT_INVALID:
+            return False  # another ground station or companion, not the autopilot
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        where = ""
+        if self._transport is not None:
+            where = self._transport.pin_peer()
+        with self._cond:
+            self._pinned = src
+            self._target_system, self._target_component = src
+        log.info("autopilot pinned: system %d component %d%s%s", *src,
+                 f" at {where}" if where else "", " (signed)" if self.signed else "")
+        return True
+
     def _handle(self, msg: Any) -> None:
         kind = msg.get_type()
         if kind == "BAD_DATA":
-            self.stats.bad_packets += 1
+            if is_signature_reject(msg):
+                self._signature_reject()
+            else:
+                self.stats.bad_packets += 1
+            return
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        if self._pinned is None:
+            if kind != "HEARTBEAT" or not self._pin(msg):
+                return  # nothing counts before the autopilot's first heartbeat
+        elif src != self._pinned:
+            self._foreign(kind, src)
             return
         if kind == "HEARTBEAT":
             if msg.type in (mav.MAV_TYPE_GCS, mav.MAV_TYPE_ONBOARD_CONTROLLER) or \
                     msg.autopilot == mav.MAV_AUTOPILOT_INVALID:
-                return  # another ground station or companion, not the autopilot
-            if self._transport is not None:
-                self._transport.accept_peer()
+                return
             with self._cond:
                 first = self._hb_mono is None
                 self._hb_mono = time.monotonic()
-                self._target_system = msg.get_srcSystem()
-                self._target_component = msg.get_srcComponent()
                 self._armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
                 self._custom_mode = int(msg.custom_mode)
                 self.stats.heartbeats_rx += 1

@@ -22,9 +22,10 @@ class Params(BaseModel):
 
     # ------------------------------------------------------------------ MAVLink
     connection: str = Field(
-        "udpin:0.0.0.0:14540",
-        description="MAVLink connection: 'udpin:HOST:PORT' (listen for an autopilot that sends "
-        "there, simulation), 'udpout:HOST:PORT', 'tcp:HOST:PORT', or a serial device "
+        "udpin:127.0.0.1:14540",
+        description="MAVLink connection: 'udpin:HOST:PORT' (listen on that address, not every "
+        "interface, for an autopilot that sends there: simulation, labsim, a UDP telemetry "
+        "bridge), 'udpout:HOST:PORT', 'tcp:HOST:PORT', or a serial device "
         "'/dev/ttyUSB0,921600' (device,baud); empty: no autopilot",
     )
     autopilot: Literal["px4", "ardupilot"] = Field(

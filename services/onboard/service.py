@@ -380,13 +380,14 @@ class Onboard:
         return self.state.phase in LANDING_PHASES
 
 
-def make_link(params: Params) -> Any:
-    """The MAVLink adapter from params (a :class:`NullLink` when ``connection`` is empty)."""
+def make_link(params: Params, signing_key: bytes | None = None) -> Any:
+    """The MAVLink adapter from params (a :class:`NullLink` when ``connection`` is empty);
+    ``signing_key``: sign MAVLink 2 and accept only messages signed with it."""
     if not params.connection:
         return NullLink()
     from services.onboard.mavlink_link import MavlinkLink
 
-    return MavlinkLink(params.connection, autopilot=params.autopilot,
+    return MavlinkLink(params.connection, autopilot=params.autopilot, signing_key=signing_key,
                        source_system=params.source_system,
                        source_component=params.source_component,
                        heartbeat_rate_hz=params.heartbeat_rate_hz,
@@ -404,7 +405,12 @@ def run(ctx: Any) -> None:
     # The default 5 ms GIL switch interval lets the MAVLink and Zenoh threads delay a 20 ms
     # control tick by up to 5 ms; 1 ms keeps the loop's jitter at the scheduler's.
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
-    link = make_link(params).open()
+    key = None
+    if params.connection:
+        from services.protocols.mavlink_signing import profile_key
+
+        key = profile_key(ctx.profile)
+    link = make_link(params, key).open()
     try:
         onboard = Onboard(params, ctx.bus, link, ctx.clock, pose_topic=ctx.profile.pose_topic,
                           stats_path=stats_path)

@@ -29,7 +29,13 @@ log = logging.getLogger(__name__)
 
 
 class Transport:
-    """Byte transport under the MAVLink parser: ``read(timeout_s)``, ``write``, ``close``."""
+    """Byte transport under the MAVLink parser: ``read(timeout_s)``, ``write``, ``close``.
+
+    ``foreign_datagrams`` counts what a datagram transport dropped because it came from
+    another address than the pinned autopilot's.
+    """
+
+    foreign_datagrams: int = 0
 
     def read(self, timeout_s: float) -> bytes:
         raise NotImplementedError
@@ -40,19 +46,31 @@ class Transport:
     def close(self) -> None:
         raise NotImplementedError
 
-    def accept_peer(self) -> None:
-        """The last datagram came from the autopilot: reply there from now on."""
+    def pin_peer(self) -> str:
+        """The last read came from the autopilot: keep to it from now on (once; a description
+        of the peer, empty where the transport has no addresses)."""
+        return ""
 
 
 class UdpTransport(Transport):
-    """UDP: ``listen`` binds HOST:PORT and replies to the autopilot's address once it has
-    sent a HEARTBEAT (a stray datagram cannot redirect us); otherwise sends to HOST:PORT."""
+    """UDP: ``listen`` binds HOST:PORT (the configured address, e.g. 127.0.0.1 or the
+    autopilot-facing interface, not every interface) and replies to the autopilot's address;
+    otherwise sends to HOST:PORT.
+
+    :meth:`pin_peer` (the first valid autopilot HEARTBEAT) fixes the autopilot's address for
+    the life of the transport: datagrams from any other address are dropped unread and counted
+    in ``foreign_datagrams``, so a stray or forged datagram can neither redirect our stream nor
+    reach the parser.  No ``SO_REUSEADDR``: on Linux it would let another process bind the same
+    port and take the autopilot's datagrams.
+    """
 
     def __init__(self, host: str, port: int, listen: bool) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.listen = listen
+        self.foreign_datagrams = 0
+        self._pinned: tuple[str, int] | None = None
         try:
             if listen:
-                self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
                 self.sock.bind((host, port))
                 self.remote: tuple[str, int] | None = None
             else:
@@ -73,13 +91,23 @@ class UdpTransport(Transport):
             return b""
         except ConnectionRefusedError:
             return b""  # ICMP port unreachable from an earlier send: the peer is not up yet
-        self._last_from = (str(addr[0]), int(addr[1]))
+        src = (str(addr[0]), int(addr[1]))
+        if self._pinned is not None and src != self._pinned:
+            self.foreign_datagrams += 1
+            n = self.foreign_datagrams
+            if n <= 10 or n % 100 == 0:
+                log.warning("MAVLink datagram from %s:%d dropped: the autopilot is at %s:%d "
+                            "(%d foreign datagrams so far)", *src, *self._pinned, n)
+            return b""
+        self._last_from = src
         return data
 
-    def accept_peer(self) -> None:
-        if self._last_from is not None and self._last_from != self.remote:
-            log.info("autopilot at %s:%d", *self._last_from)
-            self.remote = self._last_from
+    def pin_peer(self) -> str:
+        if self._pinned is None and self._last_from is not None:
+            self._pinned = self._last_from
+            if self.listen:
+                self.remote = self._pinned
+        return "" if self._pinned is None else f"{self._pinned[0]}:{self._pinned[1]}"
 
     def write(self, data: bytes) -> None:
         if self.remote is not None:

@@ -33,6 +33,28 @@ SpeedOpt = Annotated[float | None, typer.Option(
     "--speed", help="sim profiles: run the world K times faster than real time")]
 NoRecordOpt = Annotated[bool, typer.Option(
     "--no-record", help="do not record the bus into <run dir>/flight.mcap")]
+SigningOpt = Annotated[bool | None, typer.Option(
+    "--mavlink-signing/--no-mavlink-signing", help="MAVLink 2 signing between the onboard and "
+    "the autopilot (default: the profile's mavlink_signing.enabled, on in hil, hil-slam and "
+    "autonomous); the key is created on first use")]
+
+
+def _signing_sets(sets: list[str], signing: bool | None) -> list[str]:
+    if signing is None:
+        return sets
+    return [*sets, f"mavlink_signing.enabled={'true' if signing else 'false'}"]
+
+
+def _ensure_signing_key(prof: object) -> None:
+    """Create the profile's MAVLink signing key on first use (mode 0600) when signing is on."""
+    cfg = getattr(prof, "mavlink_signing", None)
+    if cfg is None or not cfg.enabled:
+        return
+    from services.protocols.mavlink_signing import ensure_key, key_path
+
+    path = key_path(prof)
+    _, created = ensure_key(path)
+    console.print(f"MAVLink signing on, key {path}" + (" (created)" if created else ""))
 
 
 class StatusTableUI:
@@ -137,6 +159,7 @@ def _run(profile: str, sets: list[str], router: str | None, run_dir: Path | None
     prof = load_profile(profile, sets=sets)
     out = run_dir_for(prof.name, run_dir).resolve()
     console.print(f"run directory: {out}")
+    _ensure_signing_key(prof)
     if "mapper" in prof.enabled_services():
         # Each run maps from scratch into its own directory (snapshots + crash journal).
         sets = [*sets, f"services.mapper.params.data_dir={out / 'mapper'}"]
@@ -174,14 +197,15 @@ def up(
         = "forever",
     max_wall_s: Annotated[float, typer.Option("--max-wall-s", help="wall-time limit")] = 86400.0,
     no_record: NoRecordOpt = False,
+    mavlink_signing: SigningOpt = None,
     log_level: LogLevelOpt = "WARNING",
 ) -> None:
     """Start a profile's services (and a Zenoh router), supervise them, drive the mission."""
     if until not in ("landed", "forever"):
         fail("--until must be 'landed' or 'forever'", 2)
     try:
-        res = _run(profile, sets or [], router, run_dir, speed, until, max_wall_s, "table",
-                   log_level, record=not no_record)
+        res = _run(profile, _signing_sets(sets or [], mavlink_signing), router, run_dir, speed,
+                   until, max_wall_s, "table", log_level, record=not no_record)
     except ConfigError as exc:
         fail(str(exc), 2)
         return
@@ -205,13 +229,15 @@ def demo(
     speed: SpeedOpt = 2.0,
     max_wall_s: Annotated[float, typer.Option("--max-wall-s", help="wall-time limit")] = 600.0,
     no_record: NoRecordOpt = False,
+    mavlink_signing: SigningOpt = None,
     log_level: LogLevelOpt = "WARNING",
 ) -> None:
     """The main job: explore the forest until done and landed; write ./runs/<stamp>-<profile>/."""
     from services.supervisor.report import report_from_run
 
+    sets = _signing_sets(sets or [], mavlink_signing)
     try:
-        res = _run(profile, sets or [], router, run_dir, speed, "landed", max_wall_s,
+        res = _run(profile, sets, router, run_dir, speed, "landed", max_wall_s,
                    "progress", log_level, record=not no_record)
     except ConfigError as exc:
         fail(str(exc), 2)

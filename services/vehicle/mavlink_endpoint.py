@@ -9,6 +9,13 @@ of two peers never corrupt each other's frames.
 :class:`MavlinkEndpoint` is a mixin of :class:`~services.vehicle.sim_vehicle.SimVehicle`: it
 owns ``_links`` and the ``rx_*``/``tx_*`` counters of ``stats`` and hands every parsed message
 to ``_handle`` (:class:`~services.vehicle.commands.CommandHandler`).
+
+Signing (``signing_key`` of :class:`~services.vehicle.sim_vehicle.SimVehicle`): every message
+sent is signed (link id = the link's index), and, as ArduPilot with signing on, every message
+received unsigned or wrongly signed is dropped before it is handled, counted in
+``stats["rx_unsigned"]`` / ``stats["rx_bad_signature"]`` and logged (the first ten, then every
+hundredth).  One replay window is shared by all peers, so a signed message captured from the
+onboard's socket and replayed from another is refused too.
 """
 
 from __future__ import annotations
@@ -24,6 +31,12 @@ from typing import TYPE_CHECKING
 from pymavlink.dialects.v20 import common as mavlink2
 
 from common.errors import MavlinkError
+from services.protocols.mavlink_signing import (
+    SignedMAVLink,
+    enable_signing,
+    is_signature_reject,
+    refresh_timestamp,
+)
 from services.protocols.px4 import MessageWriter
 from services.vehicle.params import MavlinkLinkParams, VehicleParams
 
@@ -34,7 +47,9 @@ log = logging.getLogger(__name__)
 class Peer:
     addr: tuple[str, int]
     last_seen: float
-    parser: mavlink2.MAVLink
+    parser: SignedMAVLink
+    #: ``parser.bad_signatures`` already counted (tells wrongly signed from unsigned rejects).
+    bad_seen: int = 0
 
 
 @dataclass
@@ -60,6 +75,8 @@ class MavlinkEndpoint:
     params: VehicleParams
     stats: dict[str, int]
     _links: list[Link]
+    _signing_key: bytes | None
+    _sign_streams: dict[tuple[int, int, int], int]
 
     if TYPE_CHECKING:  # provided by the other mixins of SimVehicle
 
@@ -88,17 +105,21 @@ class MavlinkEndpoint:
         sock.setblocking(False)
         writer = MessageWriter()
         mp = self.params.mavlink
-        enc = mavlink2.MAVLink(writer, srcSystem=mp.system_id, srcComponent=mp.component_id)
+        enc = SignedMAVLink(writer, srcSystem=mp.system_id, srcComponent=mp.component_id)
+        if self._signing_key is not None:
+            enable_signing(enc, self._signing_key, link_id=len(self._links))
         remote = (lp.remote_host, lp.remote_port) if lp.remote_port > 0 else None
         log.info(
-            "MAVLink link %s: listening on %s, sending to %s",
+            "MAVLink link %s: listening on %s, sending to %s%s",
             lp.name,
             sock.getsockname()[:2],
             remote,
+            ", signed" if self._signing_key is not None else "",
         )
         return Link(lp, sock, enc, writer, remote)
 
     def _send(self, link: Link, msg: mavlink2.MAVLink_message) -> None:
+        refresh_timestamp(link.encoder)
         link.encoder.send(msg)
         data = link.writer.buf
         for addr in link.targets():
@@ -138,7 +159,10 @@ class MavlinkEndpoint:
                     continue
                 for msg in msgs:
                     if msg.get_type() == "BAD_DATA":
-                        self.stats["rx_bad"] += 1
+                        if is_signature_reject(msg):
+                            self._signature_reject(peer, addr)
+                        else:
+                            self.stats["rx_bad"] += 1
                         continue
                     self.stats["rx_messages"] += 1
                     try:
@@ -163,13 +187,29 @@ class MavlinkEndpoint:
             for a in stale:
                 del lk.peers[a]
 
+    def _signature_reject(self, peer: Peer, addr: tuple[str, int]) -> None:
+        if peer.parser.bad_signatures > peer.bad_seen:
+            peer.bad_seen = peer.parser.bad_signatures
+            key, what = "rx_bad_signature", "wrongly signed (other key or replayed)"
+        else:
+            key, what = "rx_unsigned", "unsigned"
+        self.stats[key] += 1
+        n = self.stats["rx_unsigned"] + self.stats["rx_bad_signature"]
+        if n <= 10 or n % 100 == 0:
+            log.warning("MAVLink signing: %s message from %s:%d ignored (%d unsigned, "
+                        "%d wrongly signed so far)", what, addr[0], addr[1],
+                        self.stats["rx_unsigned"], self.stats["rx_bad_signature"])
+
     def _peer(self, lk: Link, addr: tuple[str, int], now: float) -> Peer:
         peer = lk.peers.get(addr)
         if peer is None:
             if len(lk.peers) >= self.params.mavlink.max_peers_per_link:
                 oldest = min(lk.peers.values(), key=lambda p: p.last_seen)
                 del lk.peers[oldest.addr]
-            parser = mavlink2.MAVLink(None)
+            parser = SignedMAVLink(None)
+            if self._signing_key is not None:
+                enable_signing(parser, self._signing_key, sign_outgoing=False,
+                               stream_timestamps=self._sign_streams)
             parser.robust_parsing = True
             peer = Peer(addr, now, parser)
             lk.peers[addr] = peer

@@ -204,7 +204,10 @@ class AutopilotParams(_Strict):
 class MavlinkLinkParams(_Strict):
     """One MAVLink UDP link (a PX4 ``mavlink start -u <bind> -o <remote>`` instance)."""
 
-    bind_host: str = Field("0.0.0.0", description="Local address the link listens on.")
+    bind_host: str = Field(
+        "127.0.0.1", description="Local address the link listens on (loopback by default: "
+        "another host reaches the simulated autopilot only when a profile says so)."
+    )
     bind_port: int = Field(
         0, ge=0, le=65535, description="Local UDP port the link listens on (0: OS-chosen)."
     )

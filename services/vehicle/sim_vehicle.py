@@ -83,6 +83,9 @@ class SimVehicle(MavlinkEndpoint, CommandHandler, TelemetryStreams):
     mavlink : open the UDP links (False: a pure in-process vehicle, driven through
         :attr:`autopilot`)
     ground_height_fn : ``f(x, y) -> z`` terrain height, m; default flat at the start height
+    signing_key : 32-byte MAVLink 2 signing key (:mod:`services.protocols.mavlink_signing`):
+        sign everything sent, ignore every command, setpoint or pose received unsigned or
+        wrongly signed (counted in ``stats``); None: no signing (PX4 SITL's default)
 
     Raises
     ------
@@ -98,8 +101,11 @@ class SimVehicle(MavlinkEndpoint, CommandHandler, TelemetryStreams):
         *,
         mavlink: bool = True,
         ground_height_fn: Callable[[float, float], float] | None = None,
+        signing_key: bytes | None = None,
     ) -> None:
         self.params = params
+        self._signing_key = signing_key
+        self._sign_streams: dict[tuple[int, int, int], int] = {}
         start = np.asarray(start_position, dtype=float).reshape(3)
         if not np.all(np.isfinite(start)) or not math.isfinite(start_yaw_rad):
             raise VehicleError(f"start pose must be finite, got {start}, yaw {start_yaw_rad}")
@@ -116,6 +122,8 @@ class SimVehicle(MavlinkEndpoint, CommandHandler, TelemetryStreams):
             "rx_bad": 0,
             "rx_ignored": 0,
             "rx_rejected": 0,
+            "rx_unsigned": 0,
+            "rx_bad_signature": 0,
             "tx_messages": 0,
             "tx_errors": 0,
             "commands": 0,

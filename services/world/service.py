@@ -184,10 +184,11 @@ class SimLoop:
     publish : called for every outgoing message.
     vehicle : the simulated vehicle (``SimVehicle``-like: ``step``, ``state``, ``on_collision``,
         ``close``); default: a new :class:`~services.vehicle.api.SimVehicle`.
+    signing_key : MAVLink 2 signing key of that new vehicle (None: unsigned).
     """
 
     def __init__(self, params: Params, scene: Scene, publish: Publish,
-                 vehicle: Any | None = None) -> None:
+                 vehicle: Any | None = None, signing_key: bytes | None = None) -> None:
         self.params = params
         self.scene = scene
         self.publish = publish
@@ -205,7 +206,7 @@ class SimLoop:
 
                 vehicle = SimVehicle(
                     params.vehicle, start_position=pos, start_yaw_rad=yaw,
-                    ground_height_fn=scene.ground.height_at,
+                    ground_height_fn=scene.ground.height_at, signing_key=signing_key,
                 )
             self.vehicle = vehicle
             self._closers.append(vehicle.close)
@@ -422,7 +423,9 @@ def run(ctx: Any) -> None:
         ctx.bus.publish(topic, msg)
 
     if mode == "sim":
-        loop = SimLoop(params, scene, publish)
+        from services.protocols.mavlink_signing import profile_key
+
+        loop = SimLoop(params, scene, publish, signing_key=profile_key(ctx.profile))
         try:
             stats = loop.run(ctx.stop, speed=float(speed), max_sim_time_s=params.max_sim_time_s)
             log.info("sim done: %.1f s sim in %.1f s wall (rtf %.2f), %d scans, %d collisions",

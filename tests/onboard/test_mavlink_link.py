@@ -196,7 +196,8 @@ def test_bad_packets_are_counted_not_fatal(link_and_peer, udp_port) -> None:
             s.recvfrom(1024)
     assert len(peer.received("HEARTBEAT")) > n
     assert link.status().connected
-    assert link.stats.bad_packets >= 1
+    # Not the pinned autopilot's address: dropped unread, every one counted.
+    assert wait_for(lambda: link.stats.foreign_datagrams >= 5, 2.0), link.stats
 
 
 def test_streams_we_do_not_use_are_muted(link_and_peer) -> None:

@@ -12,7 +12,7 @@ from services.onboard.params import Params
 
 def test_defaults_are_valid_and_documented() -> None:
     p = Params()
-    assert p.connection == "udpin:0.0.0.0:14540" and p.autopilot == "px4"
+    assert p.connection == "udpin:127.0.0.1:14540" and p.autopilot == "px4"
     assert p.pose_hold_timeout_s <= 0.5 and p.pose_land_timeout_s == 2.0
     assert p.land_when_done
     for name, f in Params.model_fields.items():

@@ -13,6 +13,10 @@ hosts:
   ground: {address: 127.0.0.1}
   onboard: {address: 127.0.0.1}
   lab: {address: 127.0.0.1}
+# MAVLink 2 signing between the onboard and the flight controller (the lab stand-in's too): the
+# key is created on first use in ~/.config/flexhil/security/<profile>/mavlink.key (mode 0600) and
+# shipped to the vehicle by `flexhil deploy onboard`; docs/security.md.
+mavlink_signing: {enabled: true}
 mission:
   takeoff_altitude_m: 1.2
 services:

@@ -20,7 +20,7 @@ def parse_connection(conn: str) -> tuple[str, tuple[Any, ...]]:
         The string is empty or malformed (the message shows the accepted forms).
     """
     if not isinstance(conn, str) or not conn.strip():
-        raise ConfigError("onboard.connection is empty: give e.g. udpin:0.0.0.0:14540")
+        raise ConfigError("onboard.connection is empty: give e.g. udpin:127.0.0.1:14540")
     conn = conn.strip()
     scheme, _, rest = conn.partition(":")
     if scheme in ("udpin", "udpout", "udp", "tcp"):
