@@ -5,7 +5,8 @@ land, OFFBOARD refused unless setpoints streamed during the last second (the PX4
 EXTENDED_SYS_STATE, LOCAL_POSITION_NED, and a kinematic body that follows velocity setpoints in
 OFFBOARD and descends in AUTO.LAND.  With ``flavour="ardupilot"`` it speaks ArduCopter's modes
 instead (GUIDED 4, LAND 9, MAV_CMD_NAV_TAKEOFF climbs in GUIDED).  Every message it receives is
-recorded with its arrival time.
+recorded with its arrival time.  With ``signing_key`` it signs and verifies with pymavlink's own
+``setup_signing`` (the third-party end of the onboard's signing).
 """
 
 from __future__ import annotations
@@ -52,11 +53,14 @@ class Px4Peer:
     main_mode: int = 3  # POSCTL (ArduPilot flavour: the copter mode number)
     sub_mode: int = 0
     takeoff_target_z_ned: float | None = None
+    signing_key: bytes | None = None
     z_log: list[tuple[float, float]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self.conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{self.port}",
                                                source_system=1, source_component=1)
+        if self.signing_key is not None:
+            self.conn.setup_signing(self.signing_key, sign_outgoing=True)
         self._stop = threading.Event()
         self._lock = threading.Lock()
         self._sp_times: list[float] = []
