@@ -67,6 +67,10 @@ class TopicQoS:
 
 # Loss or delay of these is a safety problem: never dropped, sent ahead of bulk data.
 CONTROL = TopicQoS("real_time", "block", True)
+# Poses: latest value wins.  First out, but dropped rather than queued under congestion: a
+# queue drains after a stall as a burst of old poses (the onboard judges poses by their stamp,
+# issue 15), while dropping keeps the newest moving.
+POSE = TopicQoS("real_time", "drop", True)
 # Planning traffic: small, must arrive, not latency critical.
 INTERACTIVE = TopicQoS("interactive_high", "block", False)
 # Bulk data where only the newest matters: dropped under congestion.
@@ -110,9 +114,9 @@ class Topic:
 #: Every topic of DESIGN.md, in its order; ``event/<kind>`` last.
 TABLE: tuple[Topic, ...] = (
     Topic("clock", Clock, CONTROL, "session clock tick (simulated profiles)"),
-    Topic("pose/truth", Pose, CONTROL, "ground-truth pose (simulation, lab stand-in)"),
-    Topic("pose/mocap", Pose, CONTROL, "motion-capture pose"),
-    Topic("pose/estimate", Pose, CONTROL, "SLAM pose estimate with health"),
+    Topic("pose/truth", Pose, POSE, "ground-truth pose (simulation, lab stand-in)"),
+    Topic("pose/mocap", Pose, POSE, "motion-capture pose"),
+    Topic("pose/estimate", Pose, POSE, "SLAM pose estimate with health"),
     Topic("imu", Imu, CONTROL, "inertial samples"),
     Topic("scan", Scan, BULK_DROP, "LIDAR scan, sensor frame, per-point time"),
     Topic("map/update", MapUpdate, BULK_BLOCK, "occupancy map delta (<= 5 Hz)"),

@@ -320,11 +320,16 @@ class MavlinkLink:
             return True
 
     def send_vision(self, position_enu_m: npt.ArrayLike, orientation_xyzw: npt.ArrayLike,
-                    stamp_s: float | None = None) -> bool:
-        """Forward a pose (m ENU, quaternion FLU->ENU) as VISION_POSITION_ESTIMATE (NED/FRD)."""
+                    stamp_s: float | None = None, taken_mono_s: float | None = None) -> bool:
+        """Forward a pose (m ENU, quaternion FLU->ENU) as VISION_POSITION_ESTIMATE (NED/FRD).
+
+        ``usec`` is ``stamp_s``, else the pose's capture time ``taken_mono_s`` (monotonic
+        clock), else now, on this link's boot clock: the estimator then knows how old it is.
+        """
         p = enu_to_ned(position_enu_m)
         roll, pitch, yaw = euler_ned_frd(orientation_xyzw)
-        t = time.monotonic() - self._t0 if stamp_s is None else stamp_s
+        taken = time.monotonic() if taken_mono_s is None else taken_mono_s
+        t = max(0.0, taken - self._t0) if stamp_s is None else stamp_s
         ok = self._send("vision_position_estimate_send", int(t * 1e6), float(p[0]), float(p[1]),
                         float(p[2]), roll, pitch, yaw)
         if ok:

@@ -87,8 +87,9 @@ class Params(BaseModel):
                                     "after this long -> back to disarmed (s)")
     acceptance_radius_m: float = Field(0.12, gt=0.0, description="a waypoint is reached "
                                        "within this distance (m)")
-    land_speed_mps: float = Field(0.5, gt=0.0, description="descent speed of the offboard "
-                                  "fallback landing (m/s) when the autopilot LAND is refused")
+    land_speed_mps: float = Field(0.5, gt=0.0, le=1.0, description="descent speed of the "
+                                  "offboard fallback landing (m/s, at most 1: a landing, not "
+                                  "a fall) when the autopilot LAND is refused")
     land_when_done: bool = Field(True, description="land when explore/status says done and the "
                                  "last (home) waypoint is reached")
     landed_disarm_s: float = Field(3.0, gt=0.0, description="on the ground but still armed this "
@@ -102,15 +103,22 @@ class Params(BaseModel):
     ki_z: float = Field(0.1, ge=0.0, description="vertical I gain (1/s^2)")
     kd_z: float = Field(0.1, ge=0.0, description="vertical D gain (-)")
     kp_yaw: float = Field(1.5, ge=0.0, description="yaw P gain (1/s): rad error -> rad/s")
-    integrator_limit_mps: float = Field(0.3, ge=0.0, description="anti-windup: the I term's "
-                                        "contribution is clamped to this speed (m/s)")
+    integrator_limit_mps: float = Field(0.3, ge=0.0, le=1.0, description="anti-windup: the I "
+                                        "term's contribution is clamped to this speed (m/s, "
+                                        "at most 1)")
     integral_zone_m: float = Field(0.5, gt=0.0, description="integrate only while the axis "
                                    "error is below this (m)")
-    max_speed_xy_mps: float = Field(1.0, gt=0.0, description="horizontal speed limit (m/s)")
-    max_speed_z_mps: float = Field(0.7, gt=0.0, description="vertical speed limit (m/s)")
-    max_accel_mps2: float = Field(1.5, gt=0.0, description="setpoint change limit (m/s^2); "
-                                  "not applied when braking to zero in a failsafe")
-    max_yaw_rate_radps: float = Field(1.0, gt=0.0, description="yaw rate limit (rad/s)")
+    # Hard upper bounds: whatever a profile, an environment variable or --set says, the onboard
+    # never commands more than a lab quadrotor flown among obstacles should do.
+    max_speed_xy_mps: float = Field(1.0, gt=0.0, le=5.0, description="horizontal speed limit "
+                                    "(m/s, at most 5)")
+    max_speed_z_mps: float = Field(0.7, gt=0.0, le=2.0, description="vertical speed limit "
+                                   "(m/s, at most 2)")
+    max_accel_mps2: float = Field(1.5, gt=0.0, le=5.0, description="setpoint change limit "
+                                  "(m/s^2, at most 5); not applied when braking to zero in a "
+                                  "failsafe")
+    max_yaw_rate_radps: float = Field(1.0, gt=0.0, le=3.0, description="yaw rate limit "
+                                      "(rad/s, at most 3)")
 
     # ------------------------------------------------------------------ failsafes
     pose_hold_timeout_s: float = Field(0.4, gt=0.0, description="pose older than this -> "
@@ -120,6 +128,13 @@ class Params(BaseModel):
                                        "pose")
     pose_land_timeout_s: float = Field(2.0, gt=0.0, description="pose older than this -> "
                                        "failsafe land (s)")
+    pose_future_tolerance_s: float = Field(
+        0.2, ge=0.0, le=5.0, description="a pose stamped further than this ahead of the "
+        "session clock is dropped (s): poses are judged by their stamp, so the hosts' clocks "
+        "must agree to this (chrony/NTP) in a multi-host deployment")
+    startup_state_wait_s: float = Field(
+        1.0, gt=0.0, le=10.0, description="at start-up, an armed autopilot's landed state "
+        "(EXTENDED_SYS_STATE) is awaited this long before the vehicle is assumed airborne (s)")
     ground_hold_timeout_s: float = Field(5.0, ge=0.0, description="no path/local or mission/cmd "
                                          "for this long in flight -> hold (s; 0 = off)")
     ground_land_timeout_s: float = Field(15.0, ge=0.0, description="no ground traffic for this "
@@ -161,4 +176,6 @@ class Params(BaseModel):
             raise ValueError("geofence_min_m must be below geofence_max_m on every axis")
         if self.takeoff_altitude_m > self.geofence_max_m[2]:
             raise ValueError("takeoff_altitude_m is above the geofence ceiling")
+        if self.integrator_limit_mps > min(self.max_speed_xy_mps, self.max_speed_z_mps):
+            raise ValueError("integrator_limit_mps must not exceed the speed limits")
         return self

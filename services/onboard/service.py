@@ -100,6 +100,7 @@ class _Inbox:
     def __init__(self) -> None:
         self.lock = threading.Lock()
         self.pose: PoseIn | None = None
+        self.pose_arrived_s = 0.0
         self.pose_used = True
         self.path: PathIn | None = None
         self.commands: list[CommandIn] = []
@@ -128,7 +129,7 @@ class NullLink:
     def send_velocity(self, *_a: Any) -> bool:
         return False
 
-    def send_vision(self, *_a: Any) -> bool:
+    def send_vision(self, *_a: Any, **_k: Any) -> bool:
         return False
 
     def request(self, *_a: Any, **_k: Any) -> None:
@@ -164,6 +165,10 @@ class Onboard:
         self._vision_next = 0.0
         self._last_state_pub = -math.inf
         self._bad_frames = 0
+        self._last_pose_stamp: float | None = None
+        #: Poses dropped for a stamp going ``backwards`` or repeated (``duplicate``), stamped in
+        #: the ``future``; ``late``: kept but older than the hold timeout when they arrived.
+        self.pose_stats = {"backwards": 0, "duplicate": 0, "future": 0, "late": 0}
 
     # -------------------------------------------------------------- subscriptions
 
@@ -173,6 +178,23 @@ class Onboard:
         self.bus.subscribe("mission/cmd", self.on_cmd, MissionCmd)
         self.bus.subscribe("explore/status", self.on_explore, ExploreStatus)
         self.bus.subscribe("event/collision", self.on_collision, Event)
+
+    def pose_time(self, stamp_s: float, arrived_s: float) -> float | None:
+        """When a pose stamped ``stamp_s`` (session clock) was taken, on the monotonic clock.
+
+        Its age is the session clock's now minus its stamp (in wall seconds: divided by the sim
+        speed), so a pose that arrives late, e.g. a burst queued during a Wi-Fi stall, is as old
+        as its stamp says, not fresh.  Without a running session clock (a sim clock that never
+        ticked) the arrival time is all there is.  None: stamped further in the future than
+        ``pose_future_tolerance_s`` (a clock skew between hosts, or a forged stamp), dropped.
+        """
+        if not getattr(self.clock, "started", True):
+            return arrived_s
+        speed = float(getattr(self.clock, "speed", 1.0) or 1.0)
+        age_s = (float(self.clock.now()) - stamp_s) / max(speed, 1e-6)
+        if age_s < -self.params.pose_future_tolerance_s:
+            return None
+        return arrived_s - max(0.0, age_s)
 
     def on_pose(self, msg: Pose) -> None:
         now = time.monotonic()
@@ -184,16 +206,43 @@ class Onboard:
                 log.warning("ignoring %d pose(s) in frame %r (the onboard flies in 'world')",
                             self._bad_frames, msg.frame)
             return
+        stamp = float(msg.stamp)
+        last = self._last_pose_stamp
+        if last is not None and stamp <= last:
+            # Out of order (a late duplicate, a replay, a source restarting its clock): the
+            # newer pose we have stays; a stamp going backwards is never "fresh".
+            self.pose_stats["backwards" if stamp < last else "duplicate"] += 1
+            n = self.pose_stats["backwards"] + self.pose_stats["duplicate"]
+            if n <= 10 or n % 500 == 0:
+                log.warning("pose stamped %.3f after %.3f dropped (%d backwards, %d duplicate "
+                            "so far)", stamp, last, self.pose_stats["backwards"],
+                            self.pose_stats["duplicate"])
+            return
+        taken = self.pose_time(stamp, now)
+        if taken is None:
+            self.pose_stats["future"] += 1
+            n = self.pose_stats["future"]
+            if n <= 10 or n % 500 == 0:
+                log.warning("pose stamped %.3f s ahead of our clock dropped (%d so far): are "
+                            "the hosts' clocks synchronised?", stamp - float(self.clock.now()),
+                            n)
+            return
+        self._last_pose_stamp = stamp
+        if now - taken > self.params.pose_hold_timeout_s:
+            self.pose_stats["late"] += 1  # kept (the newest we have), but it is not fresh
         vel = None if msg.velocity_mps is None else np.array(msg.velocity_mps, dtype=float)
-        pose = PoseIn(np.array(msg.position, dtype=float), yaw_of(msg.orientation), now,
+        pose = PoseIn(np.array(msg.position, dtype=float), yaw_of(msg.orientation), taken,
                       vel)
         with self.inbox.lock:
             self.inbox.pose = pose
+            self.inbox.pose_arrived_s = now
             self.inbox.pose_used = False
-        if self.params.forward_pose and now >= self._vision_next:
+        if self.params.forward_pose and now >= self._vision_next and \
+                now - taken <= self.params.pose_hold_timeout_s:
+            # A late pose is not forwarded: the autopilot's estimator sees the gap as a gap.
             self._vision_next = max(self._vision_next + self._vision_period_s, now - 0.5 *
                                     self._vision_period_s)
-            self.link.send_vision(msg.position, msg.orientation)
+            self.link.send_vision(msg.position, msg.orientation, taken_mono_s=taken)
 
     def on_path(self, msg: Path) -> None:
         path = PathIn(np.array(msg.waypoints, dtype=float).reshape(-1, 3), msg.goal_id,
@@ -225,7 +274,7 @@ class Onboard:
         ib = self.inbox
         autopilot = self.link.status()
         with ib.lock:
-            fresh = None if ib.pose_used or ib.pose is None else ib.pose.received_s
+            fresh = None if ib.pose_used or ib.pose is None else ib.pose_arrived_s
             ib.pose_used = True
             inputs = Inputs(pose=ib.pose, path=ib.path, commands=tuple(ib.commands),
                             last_ground_s=ib.last_ground_s, last_path_s=ib.last_path_s,
@@ -355,6 +404,8 @@ class Onboard:
                     log.info("land accepted by the autopilot")
                 except MavlinkError as exc:
                     log.error("final land command failed: %s", exc)
+            elif st.phase is Phase.AUTOPILOT_CONTROL:
+                log.info("onboard stopping; the autopilot keeps flying in its own mode")
             elif st.phase is Phase.ARMING:
                 try:
                     self.link.arm(False)
@@ -367,6 +418,7 @@ class Onboard:
     def write_stats(self) -> None:
         data = self.stats.summary(1.0 / self.params.loop_rate_hz)
         data["final_state"] = self.state.phase.value
+        data.update({f"poses_{k}": v for k, v in self.pose_stats.items()})
         link_stats = getattr(self.link, "stats", None)
         if link_stats is not None:
             data.update({f"link_{k}": v for k, v in vars(link_stats).items()})

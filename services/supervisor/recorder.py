@@ -107,7 +107,7 @@ class Recorder:
                 if not r.states or r.states[-1][1] != s.state:
                     r.states.append((s.stamp, s.state, s.reason))
                 airborne = s.state in ("TAKEOFF", "HOVER", "FLIGHT", "FAILSAFE_HOLD",
-                                       "LANDING", "FAILSAFE_LAND")
+                                       "LANDING", "FAILSAFE_LAND", "AUTOPILOT_CONTROL")
                 if airborne and r.airborne_since is None:
                     r.airborne_since = s.stamp
                 if not airborne and r.airborne_since is not None:

@@ -101,7 +101,9 @@ class ControlParams(_Strict):
     )
     speed_max_up_mps: float = Field(3.0, gt=0.0, le=20.0, description="MPC_Z_VEL_MAX_UP, m/s.")
     speed_max_down_mps: float = Field(1.5, gt=0.0, le=20.0, description="MPC_Z_VEL_MAX_DN, m/s.")
-    accel_max_xy_mps2: float = Field(5.0, gt=0.0, description="Horizontal acceleration limit.")
+    accel_max_xy_mps2: float = Field(
+        5.0, gt=0.0, le=20.0, description="MPC_ACC_HOR_MAX: horizontal acceleration limit, m/s^2."
+    )
     tilt_max_rad: float = Field(
         math.radians(45.0), gt=0.0, lt=math.pi / 2, description="MPC_TILTMAX_AIR, rad."
     )

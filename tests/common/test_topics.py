@@ -34,10 +34,12 @@ _OLD_TYPES = {
     "path/global": messages.Path, "path/local": messages.Path,
     "onboard/state": messages.OnboardState, "mission/cmd": messages.MissionCmd,
 }
-_OLD_CONTROL = ("clock", "pose/", "imu", "path/local", "mission/cmd", "onboard/state", "event/")
+_OLD_CONTROL = ("clock", "imu", "path/local", "mission/cmd", "onboard/state", "event/")
 
 
 def _old_qos(topic: str) -> tuple[zenoh.Priority, zenoh.CongestionControl, bool]:
+    if topic.startswith("pose/"):  # latest value: first out, dropped rather than queued
+        return zenoh.Priority.REAL_TIME, zenoh.CongestionControl.DROP, True
     if any(topic == t or (t.endswith("/") and topic.startswith(t)) for t in _OLD_CONTROL):
         return zenoh.Priority.REAL_TIME, zenoh.CongestionControl.BLOCK, True
     if topic in ("scan", "map"):

@@ -601,3 +601,103 @@ def test_start_resumes_after_collision_hold() -> None:
     rig.tick(commands=("start",))
     assert rig.state.phase is Phase.FLIGHT  # resumed via HOVER, the path still pending
     assert [t.phase for t in rig.log[-1][1].transitions] == [Phase.HOVER, Phase.FLIGHT]
+
+
+# ----------------------------------------------------------------------------- start-up in flight
+
+
+def _airborne_rig(mode: str, offboard: bool, landed: bool | None = False) -> Rig:
+    """A rig as a restarted onboard finds it: the vehicle armed at 1.5 m."""
+    rig = Rig()
+    rig.pos = np.array([1.0, 0.5, 1.5])
+    rig.ap = AutopilotIn(connected=True, armed=True, offboard=offboard, landed=landed, mode=mode)
+    return rig
+
+
+def test_restart_in_flight_in_the_autopilots_failsafe_never_rearms() -> None:
+    rig = _airborne_rig("AUTO.LOITER", offboard=False)
+    rig.path_keepalive = False
+    cmds = [rig.tick(commands=("takeoff",)), rig.tick(commands=("start",))]
+    assert rig.state.phase is Phase.AUTOPILOT_CONTROL, rig.state.reason
+    assert "AUTO.LOITER" in rig.state.reason
+    for _ in range(100):
+        cmds.append(rig.tick(commands=("takeoff", "start"), path=PathIn(SQUARE, 1)))
+    assert not any(c.engage or c.disarm or c.land for c in cmds)
+    assert all(c.setpoint is None for c in cmds)  # nothing that would fight its failsafe
+    notices = [n for c in cmds for n in c.notices]
+    assert any("no re-arming" in n for n in notices), notices[:3]
+    assert rig.state.phase is Phase.AUTOPILOT_CONTROL
+    # Its failsafe lands it: the machine follows it down, and only then may fly again.
+    rig.pos[2] = 0.0
+    rig.ap = replace(rig.ap, landed=True, armed=False, mode="AUTO.LAND")
+    rig.tick()
+    assert rig.state.phase is Phase.LANDED
+    rig.ap = replace(rig.ap, mode="POSCTL")
+    rig.tick(commands=("takeoff",))
+    assert rig.state.phase is Phase.ARMING
+
+
+def test_restart_in_flight_land_command_is_still_obeyed() -> None:
+    rig = _airborne_rig("POSCTL", offboard=False)
+    rig.tick()
+    assert rig.state.phase is Phase.AUTOPILOT_CONTROL
+    c = rig.tick(commands=("land",))
+    assert rig.state.phase is Phase.LANDING and c.land
+
+
+def test_restart_in_flight_in_offboard_holds_where_it_is() -> None:
+    rig = _airborne_rig("OFFBOARD", offboard=True)
+    c = rig.tick(commands=("takeoff",))
+    assert rig.state.phase is Phase.HOVER, rig.state.reason
+    assert np.allclose(rig.state.hold_target_m, [1.0, 0.5, 1.5], atol=0.05)
+    assert not c.engage and c.setpoint is not None
+    assert not rig.state.mission_started  # the operator's start resumes the mission
+    assert any("takeoff ignored" in n for n in c.notices)
+    rig.run_for(1.0)
+    assert rig.state.phase is Phase.HOVER and abs(rig.pos[2] - 1.5) < 0.05
+    assert not any(cm.engage for _, cm in rig.log)
+
+
+def test_restart_in_flight_in_offboard_without_a_pose_holds_zero() -> None:
+    rig = _airborne_rig("OFFBOARD", offboard=True)
+    rig.pose_on = False
+    rig.pose_t = rig.t - 0.5  # stale (hold: 0.4 s), not yet lost (land: 2 s)
+    c = rig.tick()
+    assert rig.state.phase is Phase.FAILSAFE_HOLD and rig.state.hold_cause == "pose"
+    assert c.setpoint is not None and c.setpoint.is_zero and not c.engage
+
+
+def test_armed_without_landed_state_waits_then_assumes_airborne() -> None:
+    rig = _airborne_rig("AUTO.RTL", offboard=False, landed=None)
+    c = rig.tick(commands=("takeoff",))
+    assert rig.state.phase is Phase.DISARMED and not rig.state.synced
+    assert any("landed state is not known" in n for n in c.notices)
+
+    def run(seconds: float) -> None:
+        for _ in range(round(seconds / DT)):
+            rig.ap = replace(rig.ap, landed=None)  # no EXTENDED_SYS_STATE from this autopilot
+            rig.tick()
+
+    run(0.5)
+    assert not rig.state.synced
+    run(0.6)
+    assert rig.state.phase is Phase.AUTOPILOT_CONTROL and "assumed flying" in rig.state.reason
+    assert not any(cm.engage for _, cm in rig.log)
+
+
+def test_armed_on_the_ground_at_startup_is_landed_and_disarmed() -> None:
+    rig = Rig()
+    rig.ap = AutopilotIn(connected=True, armed=True, offboard=False, landed=True, mode="POSCTL")
+    rig.tick()
+    assert rig.state.phase is Phase.LANDED
+    rig.run_for(rig.cfg.landed_disarm_s + 0.1)
+    assert any(cm.disarm for _, cm in rig.log)
+
+
+def test_takeoff_refused_while_the_autopilot_reports_in_air() -> None:
+    rig = Rig()
+    rig.tick()  # synced, disarmed
+    rig.ap = replace(rig.ap, landed=False)  # disarmed in the air (kill switch, free fall)
+    c = rig.tick(commands=("takeoff",))
+    assert rig.state.phase is Phase.DISARMED and not c.engage
+    assert any("in the air" in n for n in c.notices)

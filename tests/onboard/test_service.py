@@ -194,6 +194,53 @@ def test_pose_loss_zero_setpoints_then_land(rig) -> None:
     assert "pose lost" in next(s for s in ground.states if s.state == "FAILSAFE_LAND").reason
 
 
+def _pose(ground: Ground, stamp: float, position: Any = None) -> None:
+    p = ground.peer.position_enu if position is None else position
+    ground.bus.publish("pose/truth", Pose(stamp=stamp, position=tuple(float(x) for x in p),
+                                          orientation=(0.0, 0.0, 0.0, 1.0),
+                                          velocity_mps=(0.0, 0.0, 0.0)))
+
+
+def test_old_pose_burst_after_a_stall_is_not_fresh(rig) -> None:
+    onboard, ground, peer, _stop, _th = rig()
+    _take_off(onboard, ground, peer)
+    ground.pose_on = False  # a Wi-Fi stall: nothing arrives ...
+    t_stall = time.time()
+    ground.wait_state("FAILSAFE_HOLD", 1.0)
+    time.sleep(max(0.0, t_stall + 1.0 - time.time()))
+    # ... then what was queued arrives at once: 50 poses taken 1.0 .. 0.6 s ago.
+    n = len(ground.states)
+    for k in range(50):
+        _pose(ground, t_stall + 0.4 * k / 49)
+    time.sleep(0.4)
+    after = [s.state for s in ground.states[n:]]
+    assert "HOVER" not in after, after  # judged by arrival, the burst would have looked fresh
+    assert ground.states[-1].state == "FAILSAFE_HOLD"
+    assert onboard.pose_stats["late"] >= 50, onboard.pose_stats
+    ground.pose_on = True  # the link is back: fresh poses end the hold
+    assert wait_for(lambda: ground.states[-1].state == "HOVER", 2.0), ground.states[-1]
+    assert "pose recovered" in ground.states[-1].reason
+
+
+def test_pose_stamp_going_backwards_or_into_the_future_is_dropped(rig) -> None:
+    onboard, ground, _peer, _stop, _th = rig()
+    ground.pose_on = False
+    time.sleep(0.2)
+    t = time.time()
+    _pose(ground, t, (0.1, 0.2, 0.0))
+    assert wait_for(lambda: onboard.inbox.pose is not None, 2.0)
+    _pose(ground, t - 0.05, (5.0, 5.0, 5.0))  # older than what we have
+    _pose(ground, t, (6.0, 6.0, 6.0))  # the same stamp again
+    _pose(ground, t + 30.0, (7.0, 7.0, 7.0))  # half a minute ahead of our clock
+    assert wait_for(lambda: sum(onboard.pose_stats[k] for k in
+                                ("backwards", "duplicate", "future")) == 3, 2.0)
+    assert onboard.pose_stats["backwards"] == 1 and onboard.pose_stats["duplicate"] == 1
+    assert onboard.pose_stats["future"] == 1
+    assert np.allclose(onboard.inbox.pose.position_m, (0.1, 0.2, 0.0))
+    _pose(ground, t + 0.01, (0.3, 0.2, 0.0))  # newer: taken
+    assert wait_for(lambda: np.allclose(onboard.inbox.pose.position_m, (0.3, 0.2, 0.0)), 2.0)
+
+
 def test_stop_in_flight_commands_land(rig) -> None:
     onboard, ground, peer, stop, th = rig()
     _take_off(onboard, ground, peer)

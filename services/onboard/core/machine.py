@@ -28,7 +28,16 @@ Failsafes (airborne phases; each one names itself in ``reason``):
 - autopilot heartbeat lost -> setpoint streaming stops; airborne phases go to FAILSAFE_HOLD;
   when the heartbeat comes back the machine commands a land (the link is suspect).
 
-Times (``now_s``, ``received_s``, ``last_ground_s``) are on one monotonic clock of the shell.
+Start-up: the machine takes its phase from the autopilot before it acts on any command (a
+restarted onboard may find the vehicle flying).  Disarmed: DISARMED.  Armed on the ground:
+LANDED (which disarms it).  Armed in the air (EXTENDED_SYS_STATE, or no landed state within
+``startup_state_wait_s``): in OFFBOARD, hold where it is (HOVER, mission not started: the
+operator's ``start`` resumes); in any other mode, the autopilot's own failsafe or the pilot is
+flying it: AUTOPILOT_CONTROL, which streams nothing, never arms nor switches to OFFBOARD and
+only follows the autopilot down to LANDED (``land``/``abort`` still command its landing).  A
+take-off is also refused whenever the autopilot reports the vehicle in the air.
+
+Times (``now_s``, ``source_s``, ``last_ground_s``) are on one monotonic clock of the shell.
 Positions are metres in the ENU world frame, yaw radians CCW from east.
 """
 
@@ -147,7 +156,7 @@ def resume_index(waypoints_m: npt.NDArray[np.float64], position_m: npt.NDArray[n
 
 
 def _pose_age(inputs: Inputs, now_s: float) -> float:
-    return math.inf if inputs.pose is None else now_s - inputs.pose.received_s
+    return math.inf if inputs.pose is None else now_s - inputs.pose.source_s
 
 
 def _goto(state: MachineState, phase: Phase, reason: str, now_s: float,
@@ -242,6 +251,15 @@ class _Tick:
     # -------------------------------------------------------------- rules
 
     def run(self) -> None:
+        if not self.state.synced:
+            self.sync()
+            if not self.state.synced:
+                why = ("no autopilot heartbeat" if not self.inp.autopilot.connected
+                       else "the autopilot's landed state is not known yet")
+                for cmd in self.inp.commands:
+                    self.notices.append(f"{cmd.command} refused: {why}")
+                self.state = replace(self.state, last_setpoint=None)
+                return
         self.handle_path()
         self.handle_commands()
         if self.state.airborne or self.state.phase is Phase.ARMING:
@@ -250,6 +268,37 @@ class _Tick:
         if not self.inp.autopilot.connected:
             self.setpoint = None  # nobody to stream to; the autopilot runs its own failsafe
         self.state = replace(self.state, last_setpoint=self.setpoint)
+
+    def sync(self) -> None:
+        """Take the phase from the autopilot at start-up (see the module docstring)."""
+        ap = self.inp.autopilot
+        st = self.state
+        if not ap.connected:
+            return
+        if not ap.armed:
+            self.state = replace(st, synced=True, sync_wait_s=None)
+            return
+        if ap.landed is None:
+            if st.sync_wait_s is None:
+                self.state = st = replace(st, sync_wait_s=self.now)
+            if self.now - st.sync_wait_s < self.cfg.startup_state_wait_s:
+                return
+        self.state = replace(st, synced=True, sync_wait_s=None, mission_started=False)
+        mode = ap.mode or "?"
+        if ap.landed is True:
+            self.go(Phase.LANDED, f"start-up: autopilot armed on the ground (mode {mode})",
+                    landed_since_s=self.now, disarm_sent=False)
+            return
+        where = "in the air" if ap.landed is False else "with no landed state (assumed flying)"
+        if ap.offboard:
+            reason = f"start-up: autopilot armed {where} in {mode}: hold here until start"
+            if _pose_age(self.inp, self.now) <= self.cfg.pose_hold_timeout_s:
+                self.hover_here(reason)
+            else:
+                self.hold("pose", reason + " (no fresh pose yet: zero velocity)")
+            return
+        self.go(Phase.AUTOPILOT_CONTROL, f"start-up: autopilot armed {where} in {mode} (its "
+                "failsafe or the pilot): no arming, no OFFBOARD until it has landed")
 
     def handle_path(self) -> None:
         path = self.inp.path
@@ -289,6 +338,9 @@ class _Tick:
         for cmd in self.inp.commands:
             c = cmd.command
             ph = self.state.phase
+            if ph is Phase.AUTOPILOT_CONTROL:
+                self.autopilot_control_command(c)
+                continue
             if c in ("takeoff", "start"):
                 if c == "start":
                     self.state = replace(self.state, mission_started=True)
@@ -319,10 +371,24 @@ class _Tick:
             else:
                 self.notices.append(f"unknown mission command {c!r}")
 
+    def autopilot_control_command(self, c: str) -> None:
+        mode = self.inp.autopilot.mode or "?"
+        if c == "land":
+            self.go(Phase.LANDING, f"land command (autopilot was flying in {mode})")
+        elif c == "abort":
+            self.go(Phase.FAILSAFE_LAND, f"abort command (autopilot was flying in {mode})")
+        else:
+            self.notices.append(f"{c} refused: the vehicle is airborne under the autopilot's "
+                                f"own control (mode {mode}): no re-arming, no OFFBOARD")
+
     def try_arm(self, cmd: CommandIn) -> None:
         ap = self.inp.autopilot
         if not ap.connected:
             self.notices.append(f"{cmd.command} refused: no autopilot heartbeat")
+            return
+        if ap.landed is False:
+            self.notices.append(f"{cmd.command} refused: the autopilot reports the vehicle in "
+                                f"the air (mode {ap.mode or '?'}): no re-arming")
             return
         age = _pose_age(self.inp, self.now)
         if age > self.cfg.pose_hold_timeout_s:
@@ -579,9 +645,18 @@ class _Tick:
             self.land = True
             self.state = replace(self.state, land_sent_s=self.now)
 
+    def on_autopilot_control(self) -> None:
+        ap = self.inp.autopilot
+        self.setpoint = None
+        if ap.connected and (ap.landed is True or not ap.armed):
+            self.go(Phase.LANDED, f"the autopilot has landed (mode {ap.mode or '?'})",
+                    landed_since_s=self.now, disarm_sent=False, hold_cause=None)
+            self.on_landed()
+
     def dispatch(self) -> None:
         """Run the current phase's rule (again, when a rule changed the phase mid-tick)."""
         {
+            Phase.AUTOPILOT_CONTROL: self.on_autopilot_control,
             Phase.DISARMED: self.on_ground,
             Phase.LANDED: self.on_landed,
             Phase.ARMING: self.on_arming,

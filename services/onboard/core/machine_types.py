@@ -31,6 +31,9 @@ class Phase(StrEnum):
     LANDED = "LANDED"
     FAILSAFE_HOLD = "FAILSAFE_HOLD"
     FAILSAFE_LAND = "FAILSAFE_LAND"
+    #: Found airborne at start-up with the autopilot flying in another mode than ours (its own
+    #: failsafe, or the pilot): no setpoints, no arming, no OFFBOARD, until it has landed.
+    AUTOPILOT_CONTROL = "AUTOPILOT_CONTROL"
 
 
 #: Phases in which the vehicle may be in the air (a crash or Ctrl-C here must command a land).
@@ -46,11 +49,12 @@ LANDING_PHASES = frozenset({Phase.LANDING, Phase.FAILSAFE_LAND})
 @dataclass(frozen=True)
 class PoseIn:
     """Latest navigation pose: (3,) position m ENU, yaw rad, optional (3,) velocity m/s ENU,
-    and the shell's monotonic time it arrived (s)."""
+    and when it was taken, on the shell's monotonic clock (s): its arrival minus its age by its
+    source stamp (never later than its arrival), so a pose that arrives late is old."""
 
     position_m: npt.NDArray[np.float64]
     yaw_rad: float
-    received_s: float
+    source_s: float
     velocity_mps: npt.NDArray[np.float64] | None = None
 
 
@@ -76,7 +80,8 @@ class CommandIn:
 class AutopilotIn:
     """What the MAVLink adapter knows about the autopilot.
 
-    ``connected``: a HEARTBEAT within the timeout.  ``offboard``: in the mode that follows our
+    ``connected``: a HEARTBEAT within the timeout (``armed``, ``offboard`` and ``mode`` are
+    that HEARTBEAT's).  ``offboard``: in the mode that follows our
     setpoints (PX4 OFFBOARD, ArduPilot GUIDED).  ``landed``: EXTENDED_SYS_STATE on ground, or
     ``None`` if unknown.  ``engage_error`` / ``land_error``: why the last arm+mode switch or
     land request failed (``None`` while pending or after success).
@@ -178,6 +183,7 @@ class MachineConfig:
     geofence_min_m: tuple[float, float, float] = (-50.0, -50.0, -0.5)
     geofence_max_m: tuple[float, float, float] = (50.0, 50.0, 10.0)
     collision_action: str = "hold"
+    startup_state_wait_s: float = 1.0
     gains: PidGains = field(default_factory=PidGains)
 
     @classmethod
@@ -197,6 +203,10 @@ class MachineState:
     phase: Phase = Phase.DISARMED
     previous: Phase | None = None
     reason: str = "start"
+    #: The phase has been taken from the autopilot (armed, mode, landed state) at start-up.
+    synced: bool = False
+    #: Since when (s) an armed autopilot has been waiting for its landed state at start-up.
+    sync_wait_s: float | None = None
     since_s: float = 0.0
     hold_cause: str | None = None
     #: Since when (s) the autopilot has reported disarmed or a non-offboard mode in flight.
