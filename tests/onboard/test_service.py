@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import signal
 import subprocess
 import sys
 import threading
@@ -417,6 +418,83 @@ def test_ctrl_c_in_flight_lands_real_process(zenoh_endpoint, udp_port, px4_peer,
         assert lands, out
         assert (peer.main_mode, peer.sub_mode) == (4, 6)
         assert "onboard stopping in HOVER: land" in out
+    finally:
+        ground.close()
+        bus.close()
+
+
+# ----------------------------------------------------------------------------- restart in flight
+# The first ``flexhil onboard`` takes off with the PX4-like peer and is SIGKILLed in HOVER (no
+# ``finally`` land: a crash, an OOM kill, a power glitch of the companion computer); the vehicle
+# keeps flying.  The second process must take its phase from the autopilot, never arm it again,
+# never switch it back to OFFBOARD when the autopilot has gone to its own failsafe, and still
+# obey a land command (issue 15, item 7).
+
+ENGAGING = (mav.MAV_CMD_COMPONENT_ARM_DISARM, mav.MAV_CMD_DO_SET_MODE)
+
+
+def _onboard(endpoint: str, port: int, env: dict[str, str]) -> subprocess.Popen[str]:
+    cmd = [sys.executable, "-m", "services.cli", "onboard", "--profile", "sim", "--mode", "peer",
+           "--connect", endpoint, "--mavlink", f"udpin:127.0.0.1:{port}"]
+    return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("autopilot", ["offboard", "own-failsafe"])
+def test_onboard_restarted_in_flight_takes_the_autopilots_state(
+        autopilot: str, zenoh_endpoint, udp_port, px4_peer, env, procs) -> None:
+    peer = px4_peer(udp_port)
+    bus = Bus(ZenohConfig(mode="peer", listen=[zenoh_endpoint])).open()
+    ground = Ground(bus, peer)
+    try:
+        first = _onboard(zenoh_endpoint, udp_port, env)
+        procs.append(first)
+        assert wait_for(lambda: ground.states and ground.states[-1].mode == "POSCTL", 20.0)
+        ground.command("takeoff", altitude_m=1.0)
+        ground.wait_state("HOVER", 20.0)
+        first.kill()
+        first.communicate(timeout=10)
+        if autopilot == "own-failsafe":
+            with peer._lock:  # what PX4 does when the offboard stream stops: AUTO.LOITER
+                peer.main_mode, peer.sub_mode = 4, 3
+        time.sleep(1.0)
+        assert peer.armed and peer.position_enu[2] > 0.8
+
+        t_restart = time.monotonic()
+        n = len(ground.states)
+        second = _onboard(zenoh_endpoint, udp_port, env)
+        procs.append(second)
+        want = "HOVER" if autopilot == "offboard" else "AUTOPILOT_CONTROL"
+        assert wait_for(lambda: any(s.state == want for s in ground.states[n:]), 20.0), \
+            [(s.state, s.reason) for s in ground.states[n:]][-5:]
+        took = next(s for s in ground.states[n:] if s.state == want)
+        assert took.reason.startswith("start-up: autopilot armed in the air"), took.reason
+        # The supervisor's usual opening, repeated: it must not (re-)engage the vehicle.
+        for _ in range(3):
+            ground.command("takeoff", altitude_m=1.0)
+            ground.command("start")
+            time.sleep(0.5)
+        engaging = [r for r in peer.received("COMMAND_LONG")
+                    if r.t >= t_restart and int(r.msg.command) in ENGAGING]
+        assert not engaging, [int(r.msg.command) for r in engaging]
+        later = [s.state for s in ground.states[n:] if s.state != "DISARMED"]
+        assert set(later) == {want}, later
+        assert peer.armed and peer.position_enu[2] > 0.8
+        setpoints = [r for r in peer.received("SET_POSITION_TARGET_LOCAL_NED")
+                     if r.t >= t_restart]
+        if autopilot == "offboard":
+            assert len(setpoints) > 20  # it holds the vehicle where it is
+        else:
+            assert not setpoints  # nothing that would fight the autopilot's own failsafe
+            assert (peer.main_mode, peer.sub_mode) == (4, 3)
+        # The operator can still bring it down.
+        ground.command("land")
+        ground.wait_state("LANDED", 20.0)
+        assert not peer.armed
+        second.send_signal(signal.SIGINT)
+        out, _ = second.communicate(timeout=20)
+        assert second.returncode == 0, out[-3000:]
     finally:
         ground.close()
         bus.close()
