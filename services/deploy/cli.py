@@ -117,6 +117,7 @@ def onboard(
             target_python=target_python,
             target_arch=target_arch,
             connect_timeout_s=connect_timeout_s,
+            dry_run=dry_run,
         )
         steps = runner.plan(opts, templates, profile_text)
         if dry_run:

@@ -21,6 +21,7 @@ from pathlib import Path
 from common.errors import DeployError
 from services.deploy.core.plan import (
     LAUNCHER_NAME,
+    SECRET_FILES,
     DeployOptions,
     Step,
     base_dependencies,
@@ -73,14 +74,18 @@ def load_templates(repo: Path) -> Templates:
     return Templates(**texts)
 
 
-def resolve_profile(profile: str) -> tuple[Path, str, str | None, str]:
+def resolve_profile(profile: str, dry_run: bool = False
+                    ) -> tuple[Path, str, str | None, str, str | None]:
     """Path and text of a profile, validated by the project's loader.
 
     Returns
     -------
     tuple
-        ``(path, yaml_text, default_router, vehicle)`` where ``default_router`` is
-        ``tcp/<hosts.ground.address>:7447`` when the profile names a ground host.
+        ``(path, yaml_text, default_router, vehicle, mavlink_key_hex)`` where
+        ``default_router`` is ``tcp/<hosts.ground.address>:7447`` when the profile names a
+        ground host, and ``mavlink_key_hex`` the profile's MAVLink signing key (created here on
+        first use, as ``flexhil up`` does; a dry run creates nothing and plans with zeros)
+        when it signs MAVLink, else None.
     """
     from common.config import load_profile, resolve_profile_path
 
@@ -88,7 +93,17 @@ def resolve_profile(profile: str) -> tuple[Path, str, str | None, str]:
     prof = load_profile(path)
     ground = prof.hosts.get("ground")
     router = f"tcp/{ground.address}:7447" if ground is not None else None
-    return path, path.read_text(), router, prof.vehicle
+    key_hex = None
+    if prof.mavlink_signing.enabled:
+        from services.protocols.mavlink_signing import KEY_BYTES, ensure_key, key_path
+
+        if dry_run and not key_path(prof).exists():
+            return path, path.read_text(), router, prof.vehicle, "00" * KEY_BYTES
+        key, created = ensure_key(key_path(prof))
+        key_hex = key.hex()
+        log.info("MAVLink signing key %s%s shipped to the target", key_path(prof),
+                 " (created)" if created else "")
+    return path, path.read_text(), router, prof.vehicle, key_hex
 
 
 def native_tag() -> tuple[str, str]:
@@ -115,6 +130,7 @@ def build_options(
     target_arch: str | None = None,
     connect_timeout_s: int = 10,
     extra_args: tuple[str, ...] = (),
+    dry_run: bool = False,
 ) -> tuple[DeployOptions, Templates, str]:
     """Validated options, the templates and the profile text for a deployment."""
     from services.deploy.core.plan import DEFAULT_PREFIX, parse_target
@@ -124,7 +140,8 @@ def build_options(
         pyproject = (repo / "pyproject.toml").read_text()
     except OSError as exc:
         raise DeployError(f"cannot read {repo / 'pyproject.toml'}: {exc}") from None
-    profile_path, profile_text, default_router, prof_vehicle = resolve_profile(profile)
+    profile_path, profile_text, default_router, prof_vehicle, key_hex = resolve_profile(
+        profile, dry_run)
     router = ground_router or default_router
     if router is None:
         raise DeployError("no --ground-router given and the profile names no ground host")
@@ -156,6 +173,7 @@ def build_options(
         vehicle=vehicle or prof_vehicle,
         connect_timeout_s=connect_timeout_s,
         extra_args=extra_args,
+        mavlink_key_hex=key_hex,
     )
     return opts, load_templates(repo), profile_text
 
@@ -201,6 +219,12 @@ def run_steps(steps: list[Step], echo: Callable[[str], None] = log.info) -> None
             path = Path(step.write_path)
             try:
                 path.parent.mkdir(parents=True, exist_ok=True)
+                if path.name in SECRET_FILES:
+                    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+                    os.fchmod(fd, 0o600)
+                    with os.fdopen(fd, "w") as f:
+                        f.write(step.content or "")
+                    continue
                 path.write_text(step.content or "")
                 if path.name in EXECUTABLE:
                     path.chmod(path.stat().st_mode | stat.S_IXUSR | stat.S_IXGRP | stat.S_IXOTH)

@@ -262,3 +262,45 @@ def test_cli_rejects_bad_router_with_exit_code(tmp_path: Path) -> None:
         capture_output=True, text=True, timeout=120, cwd=REPO,
     )
     assert r.returncode == 2, r.stderr
+
+
+def test_signing_key_is_shipped_owner_only_and_never_printed(tmp_path: Path) -> None:
+    from services.deploy.runner import run_steps
+
+    key = "ab" * 32
+    o = _opts(prefix="/tmp/fh", init="launcher", stage=str(tmp_path / "stage"),
+              mavlink_key_hex=key)
+    assert key not in repr(o)
+    cmd = service_command(o)
+    assert cmd[cmd.index("--set") + 1] == \
+        "mavlink_signing.key_file=/tmp/fh/etc/security/mavlink.key"
+    steps = plan_deploy(o, UNIT, LAUNCHER, ZENOH_CLIENT, INSTALLER, "name: hil\n")
+    by = {s.name: s for s in steps}
+    step = by["write:mavlink.key"]
+    assert key not in step.render()  # what --dry-run prints
+    assert "mkdir -p -m 0700" in by["remote-stage"].argv[-1]
+    run_steps([step], echo=lambda _s: None)
+    written = Path(step.write_path or "")
+    assert written.read_text() == key + "\n"
+    assert written.stat().st_mode & 0o777 == 0o600
+    assert 'install -m 0600 "$STAGE/files/mavlink.key"' in INSTALLER
+    # A profile without signing ships no key and passes no key file.
+    plain = _opts()
+    assert "--set" not in service_command(plain)
+    assert "write:mavlink.key" not in {s.name for s in plan_deploy(
+        plain, UNIT, LAUNCHER, ZENOH_CLIENT, INSTALLER, "")}
+    with pytest.raises(DeployError, match="64 lowercase hex"):
+        _opts(mavlink_key_hex="not-a-key")
+
+
+def test_dry_run_of_a_signing_profile_creates_no_key(tmp_path: Path) -> None:
+    r = subprocess.run(
+        ["bash", str(REPO / "deploy/deploy-onboard.sh"), "pi@vehicle1", "--dry-run",
+         "--profile", "hil", "--ground-router", "tcp/10.0.0.1:7447", "--prefix", "/tmp/fh",
+         "--cache", str(tmp_path / "cache")],
+        capture_output=True, text=True, timeout=120,
+        env={"PATH": "/usr/bin:/bin", "DEPLOY_PYTHON": sys.executable, "HOME": str(tmp_path)},
+    )
+    assert r.returncode == 0, r.stderr
+    assert "write:mavlink.key" in r.stdout and "00" * 32 not in r.stdout
+    assert not list(tmp_path.rglob("mavlink.key"))

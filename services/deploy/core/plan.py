@@ -23,6 +23,10 @@ from dataclasses import dataclass, field
 from common.errors import DeployError
 
 UNIT_NAME = "flexhil-onboard.service"
+#: The MAVLink signing key's name in the staged files and under ``<prefix>/etc/security/``.
+MAVLINK_KEY_NAME = "mavlink.key"
+#: Staged files written with mode 0600 (secrets).
+SECRET_FILES = frozenset({MAVLINK_KEY_NAME})
 LAUNCHER_NAME = "flexhil-onboard-launch"
 DEFAULT_PREFIX = "/opt/flexhil"
 INIT_SYSTEMS = ("auto", "systemd", "launcher")
@@ -152,6 +156,9 @@ class DeployOptions:
     command_timeout_s: int = 900
     build_timeout_s: int = 1800
     extra_args: tuple[str, ...] = field(default_factory=tuple)
+    #: The profile's MAVLink signing key (64 hex digits) to install on the target with mode
+    #: 0600, or None when the profile does not sign MAVLink.  Never printed.
+    mavlink_key_hex: str | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         parse_endpoint(self.ground_router)
@@ -169,6 +176,16 @@ class DeployOptions:
             _check_path("extra service argument", arg.replace("=", "+"))
         if not self.base_deps:
             raise DeployError("no base dependencies given")
+        if self.mavlink_key_hex is not None and not re.fullmatch(r"[0-9a-f]{64}",
+                                                                  self.mavlink_key_hex):
+            raise DeployError("the MAVLink signing key must be 64 lowercase hex digits")
+
+    @property
+    def mavlink_key_path(self) -> str | None:
+        """Where the signing key goes on the target (None: no signing)."""
+        if self.mavlink_key_hex is None:
+            return None
+        return f"{self.prefix}/etc/security/{MAVLINK_KEY_NAME}"
 
     @property
     def wheelhouse(self) -> str:
@@ -225,6 +242,8 @@ def service_command(opts: DeployOptions) -> list[str]:
         "client",
         "--connect",
         opts.ground_router,
+        *(["--set", f"mavlink_signing.key_file={opts.mavlink_key_path}"]
+          if opts.mavlink_key_path else []),
         *opts.extra_args,
     ]
 
@@ -442,6 +461,8 @@ def plan_deploy(
         LAUNCHER_NAME: render_launcher(launcher_template, opts),
         "install-onboard.sh": installer,
     }
+    if opts.mavlink_key_hex is not None:
+        rendered[MAVLINK_KEY_NAME] = opts.mavlink_key_hex + "\n"  # written 0600, never shown
     for name, text in rendered.items():
         steps.append(Step(f"write:{name}", f"render {name}", write_path=f"{files}/{name}",
                           content=text))
@@ -457,7 +478,8 @@ def plan_deploy(
         Step(
             "remote-stage",
             f"create an empty staging directory {rs} on the target",
-            _ssh(opts, f"rm -rf {shlex.quote(rs)} && mkdir -p {shlex.quote(rs)}"),
+            # 0700: the staged files include the signing key until the installer moves it.
+            _ssh(opts, f"rm -rf {shlex.quote(rs)} && mkdir -p -m 0700 {shlex.quote(rs)}"),
             timeout_s=opts.connect_timeout_s + 30,
         ),
         Step(

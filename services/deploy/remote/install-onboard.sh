@@ -58,6 +58,13 @@ with_timeout "$PREFIX/venv/bin/python" -m pip install --quiet --no-index --disab
 install -m 0644 "$STAGE/files/profile.yaml" "$PREFIX/etc/profile.yaml"
 install -m 0644 "$STAGE/files/zenoh-client.json5" "$PREFIX/etc/zenoh-client.json5"
 install -m 0755 "$STAGE/files/$LAUNCHER" "$PREFIX/bin/$LAUNCHER"
+# The profile's MAVLink signing key (only when it signs): owner-only, and out of the stage.
+if [[ -f "$STAGE/files/mavlink.key" ]]; then
+  install -d -m 0700 "$PREFIX/etc/security"
+  install -m 0600 "$STAGE/files/mavlink.key" "$PREFIX/etc/security/mavlink.key"
+  rm -f "$STAGE/files/mavlink.key"
+  log "MAVLink signing key installed in $PREFIX/etc/security (mode 0600)"
+fi
 
 if [[ $INIT == systemd ]]; then
   $SUDO install -m 0644 "$STAGE/files/$UNIT" "/etc/systemd/system/$UNIT"
