@@ -161,6 +161,13 @@ def test_hil_short_mission_through_the_lab_stand_in(tmp_path: Path) -> None:
     summary = json.loads((run / "summary.json").read_text())
     assert summary["outcome"] == "complete", (summary, _logs(run))
     assert summary["collisions"] == 0
+    # hil signs MAVLink by default (issue 15): both ends signed, and nothing either refused.
+    assert "MAVLink signing on, key" in res.stdout
+    onboard_log = (run / "logs" / "onboard.log").read_text()
+    labsim_log = (run / "logs" / "labsim.log").read_text()
+    assert "(px4, signed)" in onboard_log and "(signed)" in onboard_log, onboard_log[-2000:]
+    assert ", signed" in labsim_log, labsim_log[-2000:]
+    assert "MAVLink signing:" not in onboard_log + labsim_log
     traj = _tum(run)
     assert traj[:, 3].max() > 0.8
     # The map holds the pillars, though the lab is empty: scans were simulated at mocap poses.
