@@ -153,8 +153,13 @@ def test_server_answers_like_motive() -> None:
 
 @pytest.mark.integration
 @pytest.mark.timeout(120)
-def test_emulated_drone_flies_over_mavlink_and_mocap_sees_it() -> None:
+def test_emulated_drone_flies_over_mavlink_and_mocap_sees_it(tmp_path) -> None:
     from mavlink_gcs import ML, GroundStation  # type: ignore[import-not-found]
+
+    from services.protocols.mavlink_signing import ensure_key
+
+    # The hil profile signs MAVLink: the drone answers only a client holding the key.
+    key, _ = ensure_key(tmp_path / "mavlink.key")
 
     cmd_port, mav_bind, mav_remote = _port(), _port(), _port()
     ep = f"tcp/127.0.0.1:{_port(socket.SOCK_STREAM)}"
@@ -172,6 +177,7 @@ def test_emulated_drone_flies_over_mavlink_and_mocap_sees_it() -> None:
         # This client sends no vision pose; the hil profile's EKF-fusion requirement is
         # exercised by the hil end-to-end test, where the onboard forwards the mocap pose.
         "services.labsim.params.vehicle.autopilot.require_external_pose=false",
+        f"mavlink_signing.key_file={tmp_path / 'mavlink.key'}",
     ]
     stop = threading.Event()
     errors: list[BaseException] = []
@@ -193,6 +199,7 @@ def test_emulated_drone_flies_over_mavlink_and_mocap_sees_it() -> None:
     # A reader thread keeps the socket drained while the test waits for mocap poses, and
     # commands are resent until acknowledged (issue 16: a full receive buffer drops ACKs).
     gcs = GroundStation(f"udpin:127.0.0.1:{mav_remote}")
+    gcs.conn.setup_signing(key, sign_outgoing=True)
     try:
         with client:
             mth.start()
