@@ -12,8 +12,8 @@ evo, the metrics the field reports:
   segments, x 100).
 
 With the run's ``flight.mcap`` it also scores the map: the recorded ``scan`` sweeps (posed by
-truth) are inserted into a fresh mapper with the run's parameters, the same sweeps that SLAM
-registered, and ``map_agreement`` is the fraction of the truth map's occupied cells that lie
+truth) go through the mapper's offline replay with the run's parameters (the window of sweeps
+the live map held), and ``map_agreement`` is the fraction of the truth map's occupied cells that lie
 within one voxel (26-neighbourhood) of an occupied cell of the map built from the estimate
 (the run's live ``map.bt``).
 
@@ -26,7 +26,7 @@ from __future__ import annotations
 import copy
 import json
 import logging
-from collections.abc import Callable
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -201,70 +201,27 @@ def map_agreement(truth_occupied: npt.ArrayLike, est_occupied: npt.ArrayLike,
     return float(near.mean())
 
 
-def truth_map(flight_path: Path, only_stamps: set[float] | None = None,
-              progress: Callable[[int, int], None] | None = None) -> tuple[Any, dict[str, Any]]:
+def truth_map(flight_path: Path, out_dir: Path) -> tuple[Any, dict[str, Any]]:
     """A map of the recorded ``scan`` sweeps (posed by truth), with the run's mapper params.
 
-    Parameters
-    ----------
-    flight_path
-        The run's ``flight.mcap``.
-    only_stamps
-        Insert only the sweeps with these stamps (those SLAM registered, which its map holds);
-        ``None``: every sweep.
-    progress
-        Called with (done, total) now and then.
+    The mapper's own offline replay (its spec's ``replay``, as ``flexhil replay --only
+    mapper``) inserts the window of sweeps the live map held: from the mapper's subscription
+    to the saved snapshot, as many as it inserted (of ``scan/deskewed``: one per sweep SLAM
+    registered).
 
     Returns
     -------
     (OccupancyMap, dict)
-        The map and counts (``truth_scans_inserted``, ``truth_scans_recorded``).
+        The map and the replay's counts.
     """
-    from common.messages import Scan
-    from services.mapper.mapper import Mapper
-    from services.mapper.params import Params
+    from services.occupancy import OccupancyMap
     from services.supervisor.flight import FlightReader
+    from services.supervisor.replay import replay_offline
 
-    reader = FlightReader(flight_path)
-    recorded = reader.info.profile.get("services", {}).get("mapper", {}).get("params", {})
-    params = Params.model_validate(recorded)
-    mapper = Mapper(params, data_dir=None)
-    total = int(reader.info.counts.get("scan", 0))
-    seen = 0
-    for rec in reader.records():
-        if rec.topic != "scan":
-            continue
-        seen += 1
-        try:
-            scan = rec.message()
-        except FlexhilError as exc:
-            log.warning("truth map: skipped a recorded scan: %s", exc)
-            continue
-        if not isinstance(scan, Scan):
-            continue
-        if only_stamps is not None and round(scan.stamp, 6) not in only_stamps:
-            continue
-        mapper.handle_scan(scan)
-        if progress is not None and seen % 20 == 0:
-            progress(seen, total)
-    if progress is not None:
-        progress(seen, total)
-    return mapper.map, {"truth_scans_inserted": mapper.scans_inserted,
-                        "truth_scans_recorded": seen}
-
-
-def _registered_stamps(flight_path: Path) -> set[float]:
-    """Stamps of the sweeps SLAM published de-skewed (the ones the estimate's map holds)."""
-    from services.supervisor.flight import FlightReader
-
-    stamps: set[float] = set()
-    for rec in FlightReader(flight_path).records():
-        if rec.topic == "scan/deskewed":
-            try:
-                stamps.add(round(rec.message().stamp, 6))
-            except FlexhilError:
-                continue
-    return stamps
+    res = replay_offline(FlightReader(flight_path), "mapper", out_dir)
+    counts = {"truth_scans_inserted": res.get("scans_inserted"),
+              "truth_scans_recorded": res.get("scans_recorded")}
+    return OccupancyMap.read_bt(res["map_bt"]), counts
 
 
 def write_plot(path: Path, series: dict[str, np.ndarray], metrics_: dict[str, Any]) -> Path:
@@ -304,8 +261,7 @@ def write_plot(path: Path, series: dict[str, np.ndarray], metrics_: dict[str, An
     return Path(path)
 
 
-def evaluate_run(run_dir: Path, with_map: bool = True,
-                 progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+def evaluate_run(run_dir: Path, with_map: bool = True) -> dict[str, Any]:
     """Evaluate a run directory; writes ``evaluation.json``/``.png``, updates ``summary.json``.
 
     Parameters
@@ -316,8 +272,6 @@ def evaluate_run(run_dir: Path, with_map: bool = True,
     with_map
         Also compute ``map_agreement`` (rebuilds the truth map: about as long as the mapper
         took live, without the waiting).
-    progress
-        Progress callback for the map rebuild, (done, total).
 
     Raises
     ------
@@ -342,8 +296,8 @@ def evaluate_run(run_dir: Path, with_map: bool = True,
         from services.occupancy import OccupancyMap
 
         est_map = OccupancyMap.read_bt(bt)
-        stamps = _registered_stamps(flight)
-        tmap, counts = truth_map(flight, stamps or None, progress)
+        with tempfile.TemporaryDirectory() as tmp:
+            tmap, counts = truth_map(flight, Path(tmp))
         m.update(counts)
         agreement = map_agreement(tmap.occupied_centers(), est_map.occupied_centers(),
                                   est_map.resolution)
