@@ -22,7 +22,7 @@ from typing import Any, TypeVar
 import zenoh
 
 from common import keys, topics
-from common.codec import decode, encode
+from common.codec import check_size, decode, encode
 from common.config import ZenohConfig
 from common.errors import BusError, BusTimeout, DecodeError
 from common.messages import Message, type_for_topic
@@ -61,6 +61,8 @@ class TopicStats:
     sent: int = 0
     received: int = 0
     decode_errors: int = 0
+    #: Samples dropped by the topic's rate limit (:class:`common.topics.TopicLimits`).
+    rate_limited: int = 0
     callback_errors: int = 0
     last_error: str = ""
     last_rx_wall: float = 0.0
@@ -89,20 +91,55 @@ class BusStats:
         return errs[-1] if errs else ""
 
 
+def load_config_file(path: str) -> zenoh.Config:
+    """A json5 Zenoh config file as a ``zenoh.Config`` (:class:`BusError` when invalid)."""
+    try:
+        return zenoh.Config.from_file(path)
+    except Exception as exc:  # zenoh raises ZError on a bad file
+        raise BusError(f"cannot load the Zenoh config {path}: {exc}") from None
+
+
 def zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
-    """Translate a :class:`ZenohConfig` into a ``zenoh.Config``."""
-    conf = zenoh.Config()
+    """Translate a :class:`ZenohConfig` into a ``zenoh.Config``.
+
+    With ``cfg.config_file`` the file is the base (TLS material, access rules, limits) and the
+    mode and any endpoints of ``cfg`` are written over it.
+    """
+    conf = load_config_file(cfg.config_file) if cfg.config_file else zenoh.Config()
     conf.insert_json5("mode", json.dumps(cfg.mode))
     if cfg.connect:
         conf.insert_json5("connect/endpoints", json.dumps(cfg.connect))
     if cfg.listen:
         conf.insert_json5("listen/endpoints", json.dumps(cfg.listen))
+    if cfg.config_file:
+        return conf
     conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
     if cfg.mode != "router":
         # Peers should not gossip-connect to each other behind the router's back: keep the
         # topology the profile describes.
         conf.insert_json5("scouting/gossip/enabled", json.dumps(cfg.mode == "peer"))
     return conf
+
+
+class _Bucket:
+    """Token bucket: ``rate_hz`` on average, ``burst`` in a row (thread-safe)."""
+
+    def __init__(self, rate_hz: float, burst: int) -> None:
+        self.rate = float(rate_hz)
+        self.capacity = float(max(1, burst))
+        self.tokens = self.capacity
+        self.last: float | None = None
+        self._lock = threading.Lock()
+
+    def take(self, now: float) -> bool:
+        with self._lock:
+            if self.last is not None:
+                self.tokens = min(self.capacity, self.tokens + (now - self.last) * self.rate)
+            self.last = now
+            if self.tokens >= 1.0:
+                self.tokens -= 1.0
+                return True
+            return False
 
 
 class Publisher:
@@ -258,10 +295,22 @@ class Bus:
             key_expr = keys.key(self.vehicle, topic)
             expected = msg_type or type_for_topic(topic)
         stats = self.stats.of(topic)
+        limits = topics.limits_of(topic)
+        bucket = _Bucket(limits.rate_hz, limits.burst) if limits.rate_hz else None
 
         def _on_sample(sample: zenoh.Sample) -> None:
+            if bucket is not None and not bucket.take(time.monotonic()):
+                stats.rate_limited += 1
+                if stats.rate_limited in (1, 10, 100) or stats.rate_limited % 1000 == 0:
+                    log.warning("rate limit of %s (%g/s, burst %d): dropped %d so far",
+                                sample.key_expr, limits.rate_hz, limits.burst,
+                                stats.rate_limited)
+                return
             try:
-                msg = decode(sample.payload.to_bytes(), expected)
+                # The cap first, on Zenoh's length: an oversized payload is never copied.
+                check_size(len(sample.payload), limits, str(sample.key_expr))
+                msg = decode(sample.payload.to_bytes(), expected, limits,
+                             str(sample.key_expr))
             except DecodeError as exc:
                 stats.decode_errors += 1
                 stats.last_error = f"{sample.key_expr}: {exc}"
@@ -349,7 +398,10 @@ class Bus:
                 errors.append(bytes(reply.err.payload.to_bytes()).decode(errors="replace"))
                 continue
             try:
-                return decode(reply.ok.payload.to_bytes(), expected)  # type: ignore[return-value]
+                limits = topics.limits_of(topic)
+                check_size(len(reply.ok.payload), limits, key_expr)
+                return decode(reply.ok.payload.to_bytes(), expected,  # type: ignore[return-value]
+                              limits, key_expr)
             except DecodeError as exc:
                 self.stats.of(topic).decode_errors += 1
                 errors.append(str(exc))
@@ -397,11 +449,22 @@ class Bus:
 
 
 class Router:
-    """A Zenoh router run in-process (the Python session in router mode)."""
+    """A Zenoh router run in-process (the Python session in router mode).
 
-    def __init__(self, listen: list[str], timeout_s: float = 10.0) -> None:
-        self.bus = Bus(ZenohConfig(mode="router", listen=listen, timeout_s=timeout_s),
-                       service=None)
+    Parameters
+    ----------
+    listen
+        Endpoints to listen on (over those of ``config_file``).
+    timeout_s
+        Deadline to open.
+    config_file
+        A json5 Zenoh config (TLS listener, access rules) to start from.
+    """
+
+    def __init__(self, listen: list[str], timeout_s: float = 10.0,
+                 config_file: str | None = None) -> None:
+        self.bus = Bus(ZenohConfig(mode="router", listen=listen, timeout_s=timeout_s,
+                                   config_file=config_file), service=None)
 
     def __enter__(self) -> Router:
         self.bus.open()

@@ -1,9 +1,9 @@
 """Shared CLI pieces: the service command factory, the common options, exit codes.
 
 Every service's ``cli.py`` is one call to :func:`service_app`: the options every service takes
-(``--profile``, ``--vehicle``, ``--mode``, ``--connect``, ``--listen``, ``--log-level``,
-``--set``) are declared here once, the service declares only its own extra options as the
-parameters of a small function that turns them into overrides::
+(``--profile``, ``--vehicle``, ``--mode``, ``--connect``, ``--listen``, ``--zenoh-config``,
+``--log-level``, ``--set``) are declared here once, the service declares only its own extra
+options as the parameters of a small function that turns them into overrides::
 
     def _options(
         strategy: Annotated[str | None, typer.Option("--strategy", help="...")] = None,
@@ -51,6 +51,11 @@ ConnectOpt = Annotated[
 ListenOpt = Annotated[
     list[str] | None, typer.Option("--listen", "-l", help="Zenoh endpoint to listen on")
 ]
+ZenohConfigOpt = Annotated[
+    str | None, typer.Option(
+        "--zenoh-config", help="json5 Zenoh config file to start from (TLS, access rules, "
+        "limits; e.g. deploy/zenoh/*.json5); --mode/--connect/--listen still override it")
+]
 LogLevelOpt = Annotated[str, typer.Option("--log-level", help="DEBUG, INFO, WARNING, ERROR")]
 SetOpt = Annotated[
     list[str] | None,
@@ -79,6 +84,7 @@ def run_cli(
     log_level: str = "INFO",
     sets: list[str] | None = None,
     overrides: dict[str, Any] | None = None,
+    zenoh_config: str | None = None,
 ) -> None:
     """Run a service body from a CLI command, mapping errors to exit codes."""
     setup_logging(log_level)
@@ -86,7 +92,8 @@ def run_cli(
         fail(f"--mode must be one of {', '.join(_MODES)}, got {mode!r}", 2)
     try:
         run_service(service, body, profile=profile, vehicle=vehicle, mode=mode,
-                    connect=connect, listen=listen, sets=sets or (), overrides=overrides)
+                    connect=connect, listen=listen, sets=sets or (), overrides=overrides,
+                    zenoh_config=zenoh_config)
     except ConfigError as exc:
         fail(str(exc), 2)
     except FlexhilError as exc:
@@ -132,12 +139,14 @@ def _common_parameters(default_profile: str) -> list[inspect.Parameter]:
         p("mode", ModeOpt, None),
         p("connect", ConnectOpt, None),
         p("listen", ListenOpt, None),
+        p("zenoh_config", ZenohConfigOpt, None),
         p("log_level", LogLevelOpt, "INFO"),
         p("sets", SetOpt, None),
     ]
 
 
-_COMMON_NAMES = ("profile", "vehicle", "mode", "connect", "listen", "log_level", "sets")
+_COMMON_NAMES = ("profile", "vehicle", "mode", "connect", "listen", "zenoh_config", "log_level",
+                 "sets")
 
 
 def _resolve_body(body: str | Body) -> Body:
@@ -208,6 +217,7 @@ def service_app(
             common["connect"], common["listen"], common["log_level"],
             [*(common["sets"] or []), *launch.sets],
             overrides={k: v for k, v in launch.overrides.items() if v is not None},
+            zenoh_config=common["zenoh_config"],
         )
 
     command.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]

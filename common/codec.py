@@ -19,6 +19,7 @@ from pydantic import ValidationError
 
 from common.errors import DecodeError
 from common.messages import SCHEMA_VERSION, Message
+from common.topics import TopicLimits
 
 M = TypeVar("M", bound=Message)
 
@@ -27,8 +28,10 @@ _ALLOWED_DTYPES = frozenset(
     ["bool", "int8", "uint8", "int16", "uint16", "int32", "uint32", "int64", "uint64",
      "float16", "float32", "float64"]
 )
-#: Hard cap on a decoded payload (a Hokuyo slip-ring scan is ~2.4 MB; a map snapshot more).
-MAX_PAYLOAD_BYTES = 256 * 1024 * 1024
+#: Cap of a payload decoded without topic limits (tools, files): the largest topic cap.
+MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
+#: Limits of :func:`decode` without a topic (files and tools).
+DEFAULT_LIMITS = TopicLimits(MAX_PAYLOAD_BYTES, max_items=1 << 16, max_str=1 << 16)
 
 
 def _default(obj: Any) -> Any:
@@ -103,25 +106,57 @@ def _summarise(exc: ValidationError) -> str:
     return "; ".join(parts) + (f"; and {more} more" if more > 0 else "")
 
 
-def decode(payload: bytes | bytearray | memoryview, expected: type[M]) -> M:
+def check_size(size: int, limits: TopicLimits, topic: str = "") -> None:
+    """Raise :class:`DecodeError` when a payload of ``size`` bytes exceeds ``limits``.
+
+    Called on the transport's length, before the payload is copied out of Zenoh.
+    """
+    if size > limits.max_bytes:
+        where = f" on {topic}" if topic else ""
+        raise DecodeError(f"payload of {size} bytes{where} exceeds the topic's "
+                          f"{limits.max_bytes}-byte cap (max_bytes)")
+
+
+def decode(payload: bytes | bytearray | memoryview, expected: type[M],
+           limits: TopicLimits | None = None, topic: str = "") -> M:
     """Decode ``payload`` into an instance of ``expected``.
+
+    Parameters
+    ----------
+    payload
+        The bytes.
+    expected
+        The message type of the topic.
+    limits
+        Payload cap and msgpack container limits (default :data:`DEFAULT_LIMITS`).  The cap is
+        checked first; string, bin, array, map and extension lengths are checked from their
+        msgpack headers before anything of that size is allocated.
+    topic
+        Named in error messages.
 
     Raises
     ------
     DecodeError
         With a message naming the problem; never any other exception for bad bytes.
     """
+    lim = limits or DEFAULT_LIMITS
     try:
-        data = bytes(payload)
+        size = len(payload)
+    except TypeError as exc:
+        raise DecodeError(f"payload is not bytes ({type(payload).__name__})") from exc
+    check_size(size, lim, topic)
+    try:
+        data = payload if isinstance(payload, bytes) else bytes(payload)
     except TypeError as exc:
         raise DecodeError(f"payload is not bytes ({type(payload).__name__})") from exc
     if not data:
         raise DecodeError(f"empty payload (expected {expected.__name__})")
-    if len(data) > MAX_PAYLOAD_BYTES:
-        raise DecodeError(f"payload of {len(data)} bytes exceeds the {MAX_PAYLOAD_BYTES} cap")
+    where = f" on {topic}" if topic else ""
     try:
         envelope = msgpack.unpackb(
-            data, raw=False, ext_hook=_ext_hook, strict_map_key=True
+            data, raw=False, ext_hook=_ext_hook, strict_map_key=True,
+            max_str_len=lim.max_str, max_bin_len=lim.max_bytes, max_ext_len=lim.max_bytes,
+            max_array_len=lim.max_items, max_map_len=lim.max_items,
         )
     except DecodeError:
         raise
@@ -129,6 +164,12 @@ def decode(payload: bytes | bytearray | memoryview, expected: type[M]) -> M:
         raise DecodeError(f"garbage after the message ({len(exc.extra)} extra bytes)") from exc
     except (ValueError, msgpack.UnpackException) as exc:
         text = str(exc)
+        if "exceeds max" in text:
+            # msgpack read a length from a header that is above the limit, allocated nothing.
+            raise DecodeError(
+                f"payload{where} holds a msgpack container over the topic's limits "
+                f"(max_items={lim.max_items}, max_str={lim.max_str}, "
+                f"max_bytes={lim.max_bytes}): {text}") from exc
         if "incomplete" in text.lower() or "insufficient" in text.lower():
             raise DecodeError(f"truncated payload ({len(data)} bytes): {text}") from exc
         raise DecodeError(f"payload is not valid msgpack: {text or type(exc).__name__}") from exc

@@ -40,6 +40,7 @@ from pydantic import (
 from common.errors import ConfigError
 from common.keys import check_vehicle
 from common.resources import profile_dir
+from common.security import SecurityConfig
 from common.spec import Catalog, Host
 
 log = logging.getLogger(__name__)
@@ -71,6 +72,9 @@ class ZenohConfig(BaseModel):
         False, description="UDP multicast discovery; off so labs do not cross-talk"
     )
     timeout_s: float = Field(10.0, gt=0, description="deadline to open the session")
+    config_file: str | None = Field(
+        None, description="json5 Zenoh config to start from (TLS, access rules, limits); "
+        "mode and endpoints above are written over it")
 
     @field_validator("connect", "listen")
     @classmethod
@@ -123,6 +127,7 @@ class Profile(BaseModel):
     clock: Literal["sim", "wall"] = "wall"
     seed: int = 0
     zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
+    security: SecurityConfig = Field(default_factory=SecurityConfig)
     hosts: dict[str, HostConfig] = Field(default_factory=dict)
     mission: MissionConfig = Field(default_factory=MissionConfig)
     services: dict[str, ServiceEntry] = Field(default_factory=dict)

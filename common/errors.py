@@ -24,6 +24,10 @@ class BusError(FlexhilError):
     """The Zenoh session could not be opened or a bus operation failed."""
 
 
+class SecurityError(FlexhilError):
+    """Security material (CA, certificates, keys, access rules) is missing or invalid."""
+
+
 class BusTimeout(BusError):
     """A bus wait (query, liveliness, first message) passed its deadline."""
 

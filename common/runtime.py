@@ -9,6 +9,7 @@ import signal
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from pydantic import BaseModel
@@ -16,6 +17,7 @@ from pydantic import BaseModel
 from common.bus import Bus
 from common.clock import Clock, make_clock
 from common.config import Profile, ZenohConfig, load_profile
+from common.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -58,9 +60,23 @@ class ServiceContext:
 
 def zenoh_with_overrides(
     base: ZenohConfig, mode: str | None = None, connect: Sequence[str] | None = None,
-    listen: Sequence[str] | None = None,
+    listen: Sequence[str] | None = None, config_file: str | None = None,
 ) -> ZenohConfig:
-    """The profile's Zenoh settings with CLI flags on top (validated)."""
+    """The profile's Zenoh settings with CLI flags on top (validated).
+
+    With ``config_file`` (``--zenoh-config``) the file replaces the profile's ``zenoh``
+    section: its mode and endpoints hold unless ``mode``/``connect``/``listen`` are given.
+    """
+    if config_file:
+        from common.bus import load_config_file
+
+        if not Path(config_file).is_file():
+            raise ConfigError(f"--zenoh-config {config_file}: no such file")
+        file_mode = json.loads(load_config_file(config_file).get_json("mode") or "null")
+        data: dict[str, Any] = {"mode": mode or file_mode or "peer",
+                                "connect": list(connect or []), "listen": list(listen or []),
+                                "timeout_s": base.timeout_s, "config_file": config_file}
+        return ZenohConfig.model_validate(data)
     data = base.model_dump()
     if mode:
         data["mode"] = mode
@@ -69,6 +85,28 @@ def zenoh_with_overrides(
     if listen:
         data["listen"] = list(listen)
     return ZenohConfig.model_validate(data)
+
+
+def secured_zenoh(prof: Profile, zcfg: ZenohConfig, identity: str,
+                  vehicle: str | None = None) -> ZenohConfig:
+    """``zcfg`` under the profile's security mode, as ``identity`` (a service name).
+
+    ``off`` (or an explicit config file): unchanged.  ``mtls``: the identity's generated
+    config file (certificate, key, CA; created on first use) and ``tls/`` endpoints.
+    """
+    if prof.security.mode != "mtls" or zcfg.config_file:
+        return zcfg
+    from common import security
+
+    veh = vehicle or prof.vehicle
+    if prof.catalog is not None:
+        security.ensure_material(prof, vehicle=veh)
+    path = security.client_config_path(prof, identity, veh)
+    return zcfg.model_copy(update={
+        "config_file": str(path),
+        "connect": [security.secure_endpoint(e) for e in zcfg.connect],
+        "listen": [security.secure_endpoint(e) for e in zcfg.listen],
+    })
 
 
 def install_stop_signals(stop: threading.Event) -> None:
@@ -95,6 +133,7 @@ def run_service(
     sets: Sequence[str] = (),
     overrides: dict[str, Any] | None = None,
     stop: threading.Event | None = None,
+    zenoh_config: str | None = None,
 ) -> None:
     """Load the profile, open the bus, run ``body(ctx)`` until stopped, close everything.
 
@@ -112,8 +151,9 @@ def run_service(
         entry = prof.service(name).model_copy(update={"params": raw_params})
         prof = prof.model_copy(update={"services": {**prof.services, name: entry}})
     params = prof.params_for(name)
-    zcfg = zenoh_with_overrides(prof.zenoh, mode, connect, listen)
     veh = vehicle or prof.vehicle
+    zcfg = secured_zenoh(prof, zenoh_with_overrides(prof.zenoh, mode, connect, listen,
+                                                    zenoh_config), name, veh)
     stop = stop or threading.Event()
     install_stop_signals(stop)
     with Bus(zcfg, vehicle=veh, service=name) as bus:

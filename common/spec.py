@@ -63,6 +63,9 @@ class ServiceSpec:
         False for services that are declared but not implemented yet (their command exits 3).
     note
         Why it is not built, or anything a reader of ``flexhil topics`` should know.
+    also_runs
+        Helper processes that run under this service's identity (certificate) and declare
+        their own ``alive/<name>`` token (the supervisor's recorder).
     replay
         ``"module:function"`` of the service's offline replay, or None: what ``flexhil replay
         FILE --only <name> --out DIR`` runs, without a bus.  It is called as
@@ -87,6 +90,7 @@ class ServiceSpec:
     built: bool = True
     note: str = ""
     replay: str | None = None
+    also_runs: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         for role in ("publishes", "subscribes", "queries", "answers"):

@@ -80,6 +80,54 @@ BULK_BLOCK = TopicQoS("data", "block", False)
 DEFAULT_QOS = INTERACTIVE
 
 
+KiB = 1024
+MiB = 1024 * KiB
+
+
+@dataclass(frozen=True)
+class TopicLimits:
+    """What a receiver accepts on a topic, checked before anything is allocated.
+
+    Attributes
+    ----------
+    max_bytes
+        Largest payload (checked on the Zenoh payload's length, before it is copied or
+        decoded); also bounds every msgpack ``bin``/extension (numpy array) inside it.
+    max_items
+        Largest msgpack array or map (entry count read from its header).
+    max_str
+        Longest msgpack string, bytes.
+    rate_hz, burst
+        When ``rate_hz`` is set, a token bucket per subscription: samples beyond ``burst`` in a
+        row and ``rate_hz`` on average are dropped, counted and logged.
+    """
+
+    max_bytes: int
+    max_items: int = 64
+    max_str: int = 1024
+    rate_hz: float | None = None
+    burst: int = 0
+
+    def label(self) -> str:
+        """Short text for tables, e.g. ``4 KiB, 5/s``."""
+        size = (f"{self.max_bytes // MiB} MiB" if self.max_bytes >= MiB
+                else f"{self.max_bytes // KiB} KiB")
+        return size + (f", {self.rate_hz:g}/s" if self.rate_hz else "")
+
+
+#: Small fixed-layout messages (pose, imu, clock, state, events).
+SMALL = TopicLimits(4 * KiB)
+#: Paths: up to 1 MiB (some 40,000 waypoints of float64 xyz).
+PATHS = TopicLimits(1 * MiB)
+#: The largest sensor's scan: the Hokuyo slip-ring model's 194,580 rays (2.5 MB with rings),
+#: with headroom for per-point extras.
+SCANS = TopicLimits(8 * MiB)
+#: Map deltas and snapshots: a full dump of the demo forest's 2.4 million cells at 0.1 m with
+#: free space is ~30 MB; 64 MiB leaves room for a bigger volume without letting a peer ask a
+#: receiver for a gigabyte.
+MAPS = TopicLimits(64 * MiB)
+
+
 @dataclass(frozen=True)
 class Topic:
     """One row of the topic table.
@@ -94,12 +142,15 @@ class Topic:
         Publication settings.
     doc
         One line for ``flexhil topics`` and the docs.
+    limits
+        Payload cap, msgpack container limits and rate limit (:class:`TopicLimits`).
     """
 
     name: str
     message: type[Message]
     qos: TopicQoS
     doc: str
+    limits: TopicLimits = SMALL
 
     @property
     def family(self) -> bool:
@@ -114,16 +165,19 @@ TABLE: tuple[Topic, ...] = (
     Topic("pose/mocap", Pose, CONTROL, "motion-capture pose"),
     Topic("pose/estimate", Pose, CONTROL, "SLAM pose estimate with health"),
     Topic("imu", Imu, CONTROL, "inertial samples"),
-    Topic("scan", Scan, BULK_DROP, "LIDAR scan, sensor frame, per-point time"),
-    Topic("map/update", MapUpdate, BULK_BLOCK, "occupancy map delta (<= 5 Hz)"),
-    Topic("map", MapSnapshot, BULK_DROP, "map snapshot (queryable, OctoMap .bt)"),
-    Topic("explore/goal", Goal, INTERACTIVE, "next exploration goal"),
+    Topic("scan", Scan, BULK_DROP, "LIDAR scan, sensor frame, per-point time", SCANS),
+    Topic("map/update", MapUpdate, BULK_BLOCK, "occupancy map delta (<= 5 Hz)", MAPS),
+    Topic("map", MapSnapshot, BULK_DROP, "map snapshot (queryable, OctoMap .bt)", MAPS),
+    Topic("explore/goal", Goal, INTERACTIVE, "next exploration goal",
+          TopicLimits(4 * KiB, rate_hz=10.0, burst=20)),
     Topic("explore/status", ExploreStatus, INTERACTIVE, "coverage, done flag"),
     Topic("explore/unreachable", Unreachable, INTERACTIVE, "goal the planner cannot reach"),
-    Topic("path/global", Path, INTERACTIVE, "free path to the goal"),
-    Topic("path/local", Path, CONTROL, "waypoints for the vehicle"),
+    Topic("path/global", Path, INTERACTIVE, "free path to the goal", PATHS),
+    Topic("path/local", Path, CONTROL, "waypoints for the vehicle", PATHS),
     Topic("onboard/state", OnboardState, CONTROL, "onboard state machine, setpoint"),
-    Topic("mission/cmd", MissionCmd, CONTROL, "takeoff, start, land, abort"),
+    # A person or the supervisor: a few commands a second at most, a short burst allowed.
+    Topic("mission/cmd", MissionCmd, CONTROL, "takeoff, start, land, abort",
+          TopicLimits(4 * KiB, max_str=256, rate_hz=5.0, burst=10)),
     Topic("event/<kind>", Event, CONTROL, "events, e.g. event/collision"),
 )
 
@@ -166,6 +220,12 @@ def qos_of(name: str) -> TopicQoS:
     """QoS of ``name``; :data:`DEFAULT_QOS` for a name outside the table."""
     row = find(name)
     return row.qos if row is not None else DEFAULT_QOS
+
+
+def limits_of(name: str) -> TopicLimits:
+    """Limits of ``name``; a name outside the table gets the largest cap (tools' keys)."""
+    row = find(name)
+    return row.limits if row is not None else MAPS
 
 
 def types() -> dict[str, type[Message]]:

@@ -23,7 +23,15 @@ from rich.console import Console
 from rich.table import Table
 
 from common import topics
-from common.cli import ListenOpt, LogLevelOpt, ProfileOpt, SetOpt, fail, service_app
+from common.cli import (
+    ListenOpt,
+    LogLevelOpt,
+    ProfileOpt,
+    SetOpt,
+    ZenohConfigOpt,
+    fail,
+    service_app,
+)
 from common.config import load_profile, profile_as_dict
 from common.errors import ConfigError, FlexhilError
 from common.spec import Catalog, ServiceSpec
@@ -198,23 +206,120 @@ def topics_cmd(
 @app.command("router")
 def router(
     listen: ListenOpt = None,
+    zenoh_config: ZenohConfigOpt = None,
+    profile: Annotated[str | None, typer.Option(
+        "--profile", "-p", help="take the listener and, under security mode mtls, the TLS "
+        "material and access rules from this profile (created on first use)")] = None,
+    sets: SetOpt = None,
     log_level: LogLevelOpt = "INFO",
 ) -> None:
-    """Run a Zenoh router (the Python session in router mode) until Ctrl-C/SIGTERM."""
-    from common.bus import Router
+    """Run a Zenoh router (the Python session in router mode) until Ctrl-C/SIGTERM.
+
+    Without options: plain TCP on 127.0.0.1:7447.  ``--zenoh-config FILE`` starts from a json5
+    Zenoh config (e.g. ``deploy/zenoh/ground-router.json5`` or a generated ``router.json5``);
+    ``--profile P`` with ``security.mode: mtls`` uses the profile's generated router config:
+    TLS with client certificates on ``tls/<security.interface>:<port>`` and the access rules.
+    Access denials are logged (``flexhil.acl``) when the config enables access control.
+    """
+    from common import security, zenoh_log
+    from common.bus import Router, load_config_file
     from common.runtime import install_stop_signals, setup_logging
 
     setup_logging(log_level)
-    stop = threading.Event()
-    install_stop_signals(stop)
-    endpoints = list(listen or ["tcp/127.0.0.1:7447"])
+    endpoints = list(listen or [])
+    cfg_file = zenoh_config
     try:
-        with Router(endpoints):
-            console.print(f"zenoh router listening on {', '.join(endpoints)}")
+        if profile is not None:
+            prof = load_profile(profile, sets=sets or ())
+            if prof.security.mode == "mtls" and cfg_file is None:
+                security.ensure_material(prof)
+                cfg_file = str(security.router_config_path(prof))
+            if not endpoints and cfg_file is None:
+                endpoints = [prof.security.router_endpoint]
+        acl = False
+        shown = endpoints
+        if cfg_file is not None:
+            base = load_config_file(cfg_file)
+            acl = bool((json.loads(base.get_json("access_control")) or {}).get("enabled"))
+            shown = endpoints or json.loads(base.get_json("listen/endpoints")) or []
+        elif not endpoints:
+            endpoints = shown = ["tcp/127.0.0.1:7447"]
+        audit = zenoh_log.capture(acl_audit=acl)
+        with Router(endpoints, config_file=cfg_file):
+            err = Console(stderr=True, soft_wrap=True)
+            err.print(f"zenoh router listening on {shown}"
+                      + (f" (config {cfg_file}, access control on)" if acl else
+                         f" (config {cfg_file})" if cfg_file else ""))
+            stop = threading.Event()
+            install_stop_signals(stop)
             while not stop.wait(0.5):
                 pass
+            if audit is not None and audit.denied:
+                err.print(f"access denials: {audit.denied}")
+    except ConfigError as exc:
+        fail(str(exc), 2)
     except FlexhilError as exc:
         fail(str(exc), 1)
+
+
+# ---------------------------------------------------------------------------- security
+
+security_app = typer.Typer(help="Zenoh security: CA, per-service certificates, access rules.",
+                           no_args_is_help=True)
+app.add_typer(security_app, name="security")
+
+
+@security_app.command("init")
+def security_init(
+    profile: ProfileOpt = "hil",
+    sets: SetOpt = None,
+    vehicle: Annotated[str | None, typer.Option(
+        "--vehicle", help="vehicle whose identities to issue (default: the profile's)")] = None,
+    force: Annotated[bool, typer.Option(
+        "--force", help="rotate: a new CA and new keys for everything (redeploy the onboard "
+        "afterwards)")] = False,
+    host: Annotated[list[str] | None, typer.Option(
+        "--host", help="another name or address the router certificate is valid for")] = None,
+) -> None:
+    """Write the CA, one certificate per service and the router's access rules of a profile."""
+    from common import security
+
+    try:
+        prof = load_profile(profile, sets=sets or ())
+        res = security.init_material(prof, REGISTRY, vehicle=vehicle, force=force,
+                                     extra_hosts=tuple(host or ()))
+    except ConfigError as exc:
+        fail(str(exc), 2)
+        return
+    except FlexhilError as exc:
+        fail(str(exc), 1)
+        return
+    console.print(f"security material of profile {prof.name} in {res.root}")
+    console.print(("new CA; " if res.created_ca else "CA kept; ")
+                  + (f"issued {', '.join(res.issued)}" if res.issued else "no new certificate"))
+    console.print(f"router config (access rules): {res.root / 'zenoh' / 'router.json5'}")
+    if prof.security.mode != "mtls":
+        console.print(f"note: profile {prof.name} has security.mode={prof.security.mode}; "
+                      "use --security mtls (up/demo) or --set security.mode=mtls")
+
+
+@security_app.command("rules")
+def security_rules(
+    profile: ProfileOpt = "hil",
+    sets: SetOpt = None,
+    vehicle: Annotated[str | None, typer.Option("--vehicle", help="vehicle")] = None,
+) -> None:
+    """Print the router's access_control section derived from the specs (JSON)."""
+    from common import security
+
+    try:
+        prof = load_profile(profile, sets=sets or ())
+    except ConfigError as exc:
+        fail(str(exc), 2)
+        return
+    veh = vehicle or prof.vehicle
+    typer.echo(json.dumps(security.access_control(security.identities(REGISTRY, veh), veh),
+                          indent=2))
 
 
 def _mount_optional(module: str, name: str, help_text: str) -> None:

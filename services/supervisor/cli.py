@@ -33,6 +33,17 @@ SpeedOpt = Annotated[float | None, typer.Option(
     "--speed", help="sim profiles: run the world K times faster than real time")]
 NoRecordOpt = Annotated[bool, typer.Option(
     "--no-record", help="do not record the bus into <run dir>/flight.mcap")]
+SecurityOpt = Annotated[str | None, typer.Option(
+    "--security", help="off or mtls (default: the profile's security.mode); mtls creates "
+    "the CA, certificates and access rules on first use")]
+
+
+def _security_sets(mode: str | None) -> list[str]:
+    if mode is None:
+        return []
+    if mode not in ("off", "mtls"):
+        fail("--security must be 'off' or 'mtls'", 2)
+    return [f"security.mode={mode}"]
 
 
 class StatusTableUI:
@@ -174,13 +185,15 @@ def up(
         = "forever",
     max_wall_s: Annotated[float, typer.Option("--max-wall-s", help="wall-time limit")] = 86400.0,
     no_record: NoRecordOpt = False,
+    security_mode: SecurityOpt = None,
     log_level: LogLevelOpt = "WARNING",
 ) -> None:
     """Start a profile's services (and a Zenoh router), supervise them, drive the mission."""
     if until not in ("landed", "forever"):
         fail("--until must be 'landed' or 'forever'", 2)
+    sets = [*(sets or []), *_security_sets(security_mode)]
     try:
-        res = _run(profile, sets or [], router, run_dir, speed, until, max_wall_s, "table",
+        res = _run(profile, sets, router, run_dir, speed, until, max_wall_s, "table",
                    log_level, record=not no_record)
     except ConfigError as exc:
         fail(str(exc), 2)
@@ -205,11 +218,13 @@ def demo(
     speed: SpeedOpt = 2.0,
     max_wall_s: Annotated[float, typer.Option("--max-wall-s", help="wall-time limit")] = 600.0,
     no_record: NoRecordOpt = False,
+    security_mode: SecurityOpt = None,
     log_level: LogLevelOpt = "WARNING",
 ) -> None:
     """The main job: explore the forest until done and landed; write ./runs/<stamp>-<profile>/."""
     from services.supervisor.report import report_from_run
 
+    sets = [*(sets or []), *_security_sets(security_mode)]
     try:
         res = _run(profile, sets or [], router, run_dir, speed, "landed", max_wall_s,
                    "progress", log_level, record=not no_record)
@@ -262,7 +277,7 @@ def record(
 
     from common.bus import Bus
     from common.config import load_profile, profile_as_dict
-    from common.runtime import zenoh_with_overrides
+    from common.runtime import secured_zenoh, zenoh_with_overrides
     from services.supervisor.record import run_recorder
 
     setup_logging(log_level)
@@ -275,8 +290,10 @@ def record(
                             "sets": json.dumps(sets or [])}}
         stop = threading.Event()
         install_stop_signals(stop)
-        with Bus(zenoh_with_overrides(prof.zenoh, mode, connect), vehicle=vehicle or
-                 prof.vehicle) as bus:
+        # The recorder runs under the supervisor's identity (its spec's ``also_runs``).
+        zcfg = secured_zenoh(prof, zenoh_with_overrides(prof.zenoh, mode, connect),
+                             "supervisor", vehicle)
+        with Bus(zcfg, vehicle=vehicle or prof.vehicle) as bus:
             console.print(f"recording flexhil/{bus.vehicle}/** to {path}")
             stats = run_recorder(bus, path, meta, stop, duration_s, flush_s, compression)
     except ConfigError as exc:
@@ -334,7 +351,7 @@ def replay(
             return
         from common.bus import Bus
         from common.config import load_profile
-        from common.runtime import zenoh_with_overrides
+        from common.runtime import secured_zenoh, zenoh_with_overrides
 
         prof = load_profile(profile, sets=sets or [])
         stop = threading.Event()
@@ -344,9 +361,10 @@ def replay(
             console.print("[dim]Enter: next tick, q: quit[/]", end="")
             return sys.stdin.readline().strip().lower() != "q"
 
-        with Bus(zenoh_with_overrides(prof.zenoh, mode, connect),
-                 vehicle=vehicle or reader.info.metadata.get("flexhil", {}).get(
-                     "vehicle", prof.vehicle)) as bus:
+        veh = vehicle or reader.info.metadata.get("flexhil", {}).get("vehicle", prof.vehicle)
+        # Under mtls a replay speaks as the supervisor: the router drops what it may not put.
+        with Bus(secured_zenoh(prof, zenoh_with_overrides(prof.zenoh, mode, connect),
+                               "supervisor", veh), vehicle=veh) as bus:
             result = replay_on_bus(reader, bus, speed=speed, step=_step if step else None,
                                    stop=stop, skip=frozenset(skip or ()))
     except ConfigError as exc:

@@ -20,5 +20,6 @@ SPEC = ServiceSpec(
     queries=("map",),
     watches_liveliness=True,
     sim_clock=False,
+    also_runs=("recorder",),
     hosts=("ground",),
 )

@@ -23,10 +23,11 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 
+from common import security
 from common.bus import Bus, Router
 from common.codec import decode
 from common.config import Profile, ZenohConfig, load_profile
-from common.errors import ConfigError, DecodeError, SupervisorError
+from common.errors import BusError, ConfigError, DecodeError, SupervisorError
 from common.messages import Event, ExploreStatus, MissionCmd, OnboardState
 from services.registry import REGISTRY
 from services.supervisor.core.policy import Backoff, MissionTracker, RateMeter
@@ -161,6 +162,11 @@ class Supervisor:
         self.profile: Profile = load_profile(profile, sets=sets)
         self.profile_arg = profile
         self.sets = list(sets)
+        self.secure = self.profile.security.mode == "mtls"
+        if self.secure:
+            # First use creates the CA, the certificates and the rules; later runs reuse them.
+            security.ensure_material(self.profile, REGISTRY)
+            router_listen = security.secure_endpoint(router_listen)
         self.router_listen = router_listen
         self.run_dir = Path(run_dir) if run_dir else run_dir_for(self.profile.name)
         # Children run where the user is, so relative paths (a --profile file, the mapper's
@@ -188,6 +194,8 @@ class Supervisor:
         self.stop = threading.Event()
         self.bus: Bus | None = None
         self._router: Router | None = None
+        #: The router process (mtls: a real ``flexhil router`` with the access rules).
+        self.router_child: Child | None = None
         self._lock = threading.Lock()
         self.listeners: list[Callable[[str, bytes], None]] = []
         self.mission_started = False
@@ -222,14 +230,48 @@ class Supervisor:
         child.restart_at = None
         log.info("started %s (pid %d)", child.name, child.proc.pid)
 
+    def _client_zenoh(self) -> ZenohConfig:
+        from common.runtime import secured_zenoh
+
+        return secured_zenoh(self.profile, ZenohConfig(mode="client",
+                                                       connect=[self.router_listen]),
+                             "supervisor")
+
+    def _start_router(self) -> None:
+        """Plain: the router in-process.  mtls: ``flexhil router`` as a child process, whose
+        log (``logs/router.log``) reports every access denial."""
+        if not self.secure:
+            self._router = Router([self.router_listen])
+            self._router.__enter__()
+            return
+        argv = [sys.executable, "-m", "services.cli", "router", "--profile", self.profile_arg,
+                "--listen", self.router_listen, "--log-level", "INFO"]
+        for s in self.sets:
+            argv += ["--set", s]
+        self.router_child = Child("router", argv, self.run_dir / "logs" / "router.log")
+        self._spawn(self.router_child)
+
+    def _open_bus(self, timeout_s: float = 30.0) -> Bus:
+        """The supervisor's bus; retried until the router (a child under mtls) listens."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            bus = Bus(self._client_zenoh(), vehicle=self.profile.vehicle, service="supervisor")
+            try:
+                return bus.open()
+            except BusError as exc:
+                if time.monotonic() > deadline or (self.router_child is not None
+                                                   and not self.router_child.running()):
+                    raise SupervisorError(
+                        f"cannot reach the router at {self.router_listen}: {exc}"
+                        + (f" (see {self.router_child.log_path})" if self.router_child else "")
+                    ) from None
+                time.sleep(0.2)
+
     def start(self) -> None:
         """Open the router and the supervisor's bus, then start every service."""
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        self._router = Router([self.router_listen])
-        self._router.__enter__()
-        self.bus = Bus(ZenohConfig(mode="client", connect=[self.router_listen]),
-                       vehicle=self.profile.vehicle, service="supervisor")
-        self.bus.open()
+        self._start_router()
+        self.bus = self._open_bus()
         self.bus.on_liveliness(self._on_liveliness)
         self.bus.subscribe_raw(self._on_traffic)
         if self.record_path is not None:
@@ -467,6 +509,16 @@ class Supervisor:
             self.bus.close()
         if self._router is not None:
             self._router.__exit__(None, None, None)
+        rc = self.router_child
+        if rc is not None and rc.proc is not None and rc.running():
+            try:
+                os.killpg(rc.proc.pid, signal.SIGTERM)
+                rc.proc.wait(timeout=10)
+            except ProcessLookupError:
+                pass
+            except subprocess.TimeoutExpired:
+                os.killpg(rc.proc.pid, signal.SIGKILL)
+                rc.proc.wait(timeout=5)
 
 
 def _rates_of(service: str, rates: dict[str, float]) -> dict[str, float]:

@@ -155,9 +155,15 @@ def test_hil_short_mission_through_the_lab_stand_in(tmp_path: Path) -> None:
             f"services.mocap.params.command_port={cmd_port}",
             # A corner of the lab with pillar-1 and pillar-2 between the start and the rest.
             "services.explorer.params.world_size_m=[3.5, 4.0]",
-            "services.explorer.params.world_center_m=[-2.0, 0.0]"]
+            "services.explorer.params.world_center_m=[-2.0, 0.0]",
+            # hil is mtls by default: the material is created on first use, here in tmp.
+            f"security.dir={tmp_path / 'security'}"]
     res = _up("hil", run, sets, "--max-wall-s", "420")
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:] + _logs(run)
+    # The mission went through a real router process with TLS and the access rules on.
+    router_log = (run / "logs" / "router.log").read_text()
+    assert "tls/127.0.0.1:" in router_log and "access control on" in router_log, router_log
+    assert (tmp_path / "security" / "keys" / "onboard.uav1.key").stat().st_mode & 0o077 == 0
     summary = json.loads((run / "summary.json").read_text())
     assert summary["outcome"] == "complete", (summary, _logs(run))
     assert summary["collisions"] == 0

@@ -9,7 +9,16 @@ clock: wall
 seed: 0
 zenoh:
   mode: client
+  # Under security mode mtls every tcp/ endpoint is opened as tls/ (same host and port).
   connect: [tcp/127.0.0.1:7447]
+# Outside pure simulation every link is mutual TLS with one certificate per service, and the
+# router enforces per-service access rules (flexhil security init; created on first use).
+# The router listens on tls/<interface>:<port>: set interface to the ground station's address
+# on the lab network, never 0.0.0.0.
+security:
+  mode: mtls
+  interface: 127.0.0.1
+  port: 7447
 hosts:
   ground: {address: 127.0.0.1, description: ground station}
   onboard: {address: 127.0.0.1, description: onboard computer}

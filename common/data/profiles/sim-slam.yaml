@@ -8,6 +8,11 @@ seed: 0
 zenoh:
   mode: client
   connect: [tcp/127.0.0.1:7447]
+# Pure simulation on one machine: plain TCP on loopback (flexhil demo --security mtls for TLS
+# with per-service certificates and access rules).
+security:
+  mode: "off"
+  interface: 127.0.0.1
 hosts:
   ground: {address: 127.0.0.1}
   onboard: {address: 127.0.0.1}
