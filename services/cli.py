@@ -143,6 +143,9 @@ def topic_rows(catalog: Catalog = REGISTRY) -> list[dict[str, Any]]:
             "subscribers": roles["subscribes"],
             "queriers": roles["queries"],
             "queryables": roles["answers"],
+            "limits": {"max_bytes": t.limits.max_bytes, "max_items": t.limits.max_items,
+                       "max_str": t.limits.max_str, "rate_hz": t.limits.rate_hz,
+                       "burst": t.limits.burst},
             "doc": t.doc,
         })
     return rows
@@ -155,14 +158,16 @@ def topic_markdown(catalog: Catalog = REGISTRY) -> str:
     def names(ns: list[str]) -> str:
         return ", ".join(f"{n}*" if n in unbuilt else n for n in ns) or "-"
 
-    lines = ["| topic | type | QoS | publishers | subscribers | get / answers | what |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| topic | type | QoS | cap | publishers | subscribers | get / answers | what |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in topic_rows(catalog):
         q = topics.TopicQoS(**r["qos"]).label()
+        cap = topics.TopicLimits(**r["limits"]).label()
         query = ", ".join([*(f"{n} (get)" for n in r["queriers"]),
                            *(f"{n} (answers)" for n in r["queryables"])]) or "-"
-        lines.append(f"| `{r['topic']}` | `{r['type']}` | {q} | {names(r['publishers'])} | "
-                     f"{names(r['subscribers'])} | {query} | {r['doc']} |")
+        lines.append(f"| `{r['topic']}` | `{r['type']}` | {q} | {cap} | "
+                     f"{names(r['publishers'])} | {names(r['subscribers'])} | {query} | "
+                     f"{r['doc']} |")
     if unbuilt:
         lines += ["", f"\\* not built yet: {', '.join(sorted(unbuilt))}"]
     return "\n".join(lines) + "\n"
@@ -190,14 +195,15 @@ def topics_cmd(
 
     table = Table(title="flexhil topics (keys flexhil/<vehicle>/<topic>)",
                   caption=f"* not built yet: {', '.join(sorted(unbuilt))}" if unbuilt else None)
-    for col in ("topic", "type", "QoS", "publishers", "subscribers", "query / queryable"):
+    for col in ("topic", "type", "QoS", "cap", "publishers", "subscribers",
+                "query / queryable"):
         table.add_column(col, overflow="fold")
     for r in rows:
         q = topics.TopicQoS(**r["qos"]).label()
         query = ", ".join([*(f"{n} (get)" for n in r["queriers"]),
                            *(f"{n} (answers)" for n in r["queryables"])])
-        table.add_row(r["topic"], r["type"], q, names(r["publishers"]), names(r["subscribers"]),
-                      query or "-")
+        table.add_row(r["topic"], r["type"], q, topics.TopicLimits(**r["limits"]).label(),
+                      names(r["publishers"]), names(r["subscribers"]), query or "-")
     console.print(table)
 
 

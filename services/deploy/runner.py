@@ -80,15 +80,35 @@ def resolve_profile(profile: str) -> tuple[Path, str, str | None, str]:
     -------
     tuple
         ``(path, yaml_text, default_router, vehicle)`` where ``default_router`` is
-        ``tcp/<hosts.ground.address>:7447`` when the profile names a ground host.
+        ``tcp/<hosts.ground.address>:7447`` (``tls/`` under security mode mtls) when the
+        profile names a ground host.
     """
     from common.config import load_profile, resolve_profile_path
 
     path = resolve_profile_path(profile)
     prof = load_profile(path)
     ground = prof.hosts.get("ground")
-    router = f"tcp/{ground.address}:7447" if ground is not None else None
+    scheme = "tls" if prof.security.mode == "mtls" else "tcp"
+    router = f"{scheme}/{ground.address}:{prof.security.port}" if ground is not None else None
     return path, path.read_text(), router, prof.vehicle
+
+
+def tls_material(profile: str, service: str, vehicle: str | None
+                 ) -> tuple[tuple[str, str, str] | None, int]:
+    """``((ca, cert, key), max_rx_bytes)`` of the deployed service under mtls, else
+    ``(None, 0)``; the material is created on first use (``flexhil security init``)."""
+    from common import security
+    from common.config import load_profile, resolve_profile_path
+
+    prof = load_profile(resolve_profile_path(profile))
+    if prof.security.mode != "mtls":
+        return None, 0
+    veh = vehicle or prof.vehicle
+    m = security.ensure_material(prof, vehicle=veh)
+    cn = security.common_name(service, veh)
+    security.client_config_path(prof, service, veh)  # exists, key 0600
+    ident = next(i for i in security.identities(prof.catalog, veh) if i.name == service)
+    return (str(m.ca), str(m.cert(cn)), str(m.key(cn))), ident.max_rx_bytes
 
 
 def native_tag() -> tuple[str, str]:
@@ -129,6 +149,9 @@ def build_options(
     if router is None:
         raise DeployError("no --ground-router given and the profile names no ground host")
     parse_endpoint(router)
+    tls, max_rx = tls_material(str(profile_path), service, vehicle or prof_vehicle)
+    if tls is not None and router.startswith("tcp/"):
+        router = "tls/" + router[4:]
     tag, arch = native_tag()
     native = True
     if target_python or target_arch:
@@ -156,6 +179,8 @@ def build_options(
         vehicle=vehicle or prof_vehicle,
         connect_timeout_s=connect_timeout_s,
         extra_args=extra_args,
+        tls_files=tls,
+        max_rx_bytes=max_rx,
     )
     return opts, load_templates(repo), profile_text
 
@@ -201,7 +226,15 @@ def run_steps(steps: list[Step], echo: Callable[[str], None] = log.info) -> None
             path = Path(step.write_path)
             try:
                 path.parent.mkdir(parents=True, exist_ok=True)
-                path.write_text(step.content or "")
+                data = (Path(step.source).read_bytes() if step.source is not None
+                        else (step.content or "").encode())
+                # Created with its final mode: a key is never readable by others, not briefly.
+                fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, step.mode)
+                try:
+                    os.write(fd, data)
+                finally:
+                    os.close(fd)
+                os.chmod(path, step.mode)
                 if path.name in EXECUTABLE:
                     path.chmod(path.stat().st_mode | stat.S_IXUSR | stat.S_IXGRP | stat.S_IXOTH)
             except OSError as exc:

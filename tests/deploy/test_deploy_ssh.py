@@ -46,10 +46,11 @@ def _service_under_test() -> str:
     raise AssertionError("unreachable")
 
 
-def _router(port: int) -> zenoh.Session:
-    cfg = zenoh.Config()
+def _router(port: int, config_file: Path | None = None) -> zenoh.Session:
+    cfg = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
     cfg.insert_json5("mode", '"router"')
-    cfg.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    scheme = "tls" if config_file else "tcp"
+    cfg.insert_json5("listen/endpoints", json.dumps([f"{scheme}/127.0.0.1:{port}"]))
     cfg.insert_json5("scouting/multicast/enabled", "false")
     return zenoh.open(cfg)
 
@@ -69,7 +70,9 @@ def _wait(pred, timeout_s: float, what: str, log: Path | None = None) -> None:
     pytest.fail(f"{what} not within {timeout_s:.0f} s\n--- service log ---\n{tail}")
 
 
-def test_deploy_over_ssh_installs_starts_and_joins_zenoh(sshd, tmp_path: Path) -> None:
+@pytest.mark.parametrize("security_mode", ["off", "mtls"])
+def test_deploy_over_ssh_installs_starts_and_joins_zenoh(sshd, tmp_path: Path,
+                                                         security_mode: str) -> None:
     service = _service_under_test()
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -87,8 +90,22 @@ def test_deploy_over_ssh_installs_starts_and_joins_zenoh(sshd, tmp_path: Path) -
             mav_port = s.getsockname()[1]
         entry = raw["services"].setdefault("onboard", {})
         entry.setdefault("params", {})["connection"] = f"udpin:127.0.0.1:{mav_port}"
+    router_cfg = None
+    if security_mode == "mtls":
+        # The ground side's material (created here as `flexhil up` would on first use); the
+        # deployment ships the service's own certificate and key, and the router enforces the
+        # access rules on the deployed service too.
+        raw["security"] = {"mode": "mtls", "dir": str(tmp_path / "security"),
+                           "port": router_port}
     profile.write_text(yaml.safe_dump(raw, sort_keys=False))
-    session = _router(router_port)
+    if security_mode == "mtls":
+        from common import security
+        from common.config import load_profile
+        from services.registry import REGISTRY
+
+        security.init_material(load_profile(profile, catalog=REGISTRY), REGISTRY)
+        router_cfg = tmp_path / "security" / "zenoh" / "router.json5"
+    session = _router(router_port, router_cfg)
     try:
         argv = ["bash", str(SCRIPT), f"{sshd.user}@127.0.0.1", "--port", str(sshd.port),
                 "--identity", str(sshd.identity), "--prefix", str(prefix),
@@ -109,7 +126,14 @@ def test_deploy_over_ssh_installs_starts_and_joins_zenoh(sshd, tmp_path: Path) -
         assert flexhil.is_file()
         assert (prefix / "etc" / "profile.yaml").read_text() == profile.read_text()
         zcfg = (prefix / "etc" / "zenoh-client.json5").read_text()
-        assert f"tcp/127.0.0.1:{router_port}" in zcfg
+        scheme = "tls" if security_mode == "mtls" else "tcp"
+        assert f"{scheme}/127.0.0.1:{router_port}" in zcfg
+        if security_mode == "mtls":
+            key = prefix / "etc" / "security" / "identity.key"
+            assert key.stat().st_mode & 0o777 == 0o600
+            assert (prefix / "etc" / "security").stat().st_mode & 0o777 == 0o700
+            assert str(key) in zcfg
+            assert not list(prefix.rglob("ca.key")), "the CA's key left the ground station"
         # The offline venv holds the base dependencies only, never the ground extra.
         probe = subprocess.run(
             [str(prefix / "venv" / "bin" / "python"), "-c",

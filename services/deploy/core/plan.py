@@ -149,6 +149,10 @@ class DeployOptions:
     service: str = "onboard"
     vehicle: str = "uav1"
     connect_timeout_s: int = 10
+    #: Local paths of the TLS material to ship under mtls: ``(ca, cert, key)``; None: plain.
+    tls_files: tuple[str, str, str] | None = None
+    #: Zenoh's rx message limit written into the client config (bytes; 0: Zenoh's default).
+    max_rx_bytes: int = 0
     command_timeout_s: int = 900
     build_timeout_s: int = 1800
     extra_args: tuple[str, ...] = field(default_factory=tuple)
@@ -198,6 +202,10 @@ class Step:
     timeout_s: float = 60.0
     #: If set, the step is skipped when this file exists and the file is created on success.
     stamp: str | None = None
+    #: File mode of ``write_path`` (created with it: a key never exists readable by others).
+    mode: int = 0o644
+    #: Local file whose bytes go to ``write_path`` (instead of ``content``).
+    source: str | None = None
     #: Copy these top-level items of ``copy_from`` into ``copy_to`` (no ``__pycache__``).
     copy_from: str | None = None
     copy_to: str | None = None
@@ -205,6 +213,8 @@ class Step:
 
     def render(self) -> str:
         """Human-readable form for ``--dry-run``."""
+        if self.write_path is not None and self.source is not None:
+            return f"copy {self.source} to {self.write_path} (mode {self.mode:o})"
         if self.write_path is not None:
             return f"write {self.write_path}"
         if self.copy_from is not None:
@@ -212,8 +222,22 @@ class Step:
         return shlex.join(self.argv)
 
 
+#: Where the installer puts the TLS material on the target, under the prefix.
+REMOTE_SECURITY_DIR = "etc/security"
+
+
+def remote_tls_paths(opts: DeployOptions) -> tuple[str, str, str]:
+    """``(ca, cert, key)`` paths on the target."""
+    d = f"{opts.prefix}/{REMOTE_SECURITY_DIR}"
+    return f"{d}/ca.pem", f"{d}/identity.pem", f"{d}/identity.key"
+
+
 def service_command(opts: DeployOptions) -> list[str]:
-    """Command line the installed service runs on the target (systemd ``ExecStart``)."""
+    """Command line the installed service runs on the target (systemd ``ExecStart``).
+
+    The deployed Zenoh client config (``<prefix>/etc/zenoh-client.json5``: the router, and under
+    mtls the certificate and key) is what the service loads.
+    """
     return [
         f"{opts.prefix}/venv/bin/flexhil",
         opts.service,
@@ -221,6 +245,8 @@ def service_command(opts: DeployOptions) -> list[str]:
         f"{opts.prefix}/etc/profile.yaml",
         "--vehicle",
         opts.vehicle,
+        "--zenoh-config",
+        f"{opts.prefix}/etc/zenoh-client.json5",
         "--mode",
         "client",
         "--connect",
@@ -251,7 +277,8 @@ def strip_json5_comments(text: str) -> str:
     return "\n".join(out)
 
 
-def render_zenoh_client(template: str, ground_router: str) -> str:
+def render_zenoh_client(template: str, ground_router: str,
+                        tls: tuple[str, str, str] | None = None, max_rx_bytes: int = 0) -> str:
     """The onboard Zenoh client config: the template with ``connect`` set to the ground router.
 
     Parameters
@@ -260,6 +287,10 @@ def render_zenoh_client(template: str, ground_router: str) -> str:
         Text of ``deploy/zenoh/onboard-client.json5`` (JSON plus ``//`` comments).
     ground_router
         Endpoint of the ground station's router, e.g. ``tcp/192.168.8.10:7447``.
+    tls
+        ``(ca, cert, key)`` paths on the target: mutual TLS with this identity.
+    max_rx_bytes
+        Zenoh's rx message limit (0: keep the template's).
     """
     try:
         cfg = json.loads(strip_json5_comments(template))
@@ -269,6 +300,16 @@ def render_zenoh_client(template: str, ground_router: str) -> str:
         raise DeployError("Zenoh client template must be an object")
     cfg["mode"] = "client"
     cfg.setdefault("connect", {})["endpoints"] = [parse_endpoint(ground_router)]
+    link = cfg.setdefault("transport", {}).setdefault("link", {})
+    if max_rx_bytes:
+        link.setdefault("rx", {})["max_message_size"] = int(max_rx_bytes)
+    if tls is not None:
+        if not ground_router.startswith("tls/"):
+            raise DeployError(f"mtls needs a tls/ ground router endpoint, got {ground_router}")
+        ca, cert, key = tls
+        link["tls"] = {"root_ca_certificate": ca, "connect_certificate": cert,
+                       "connect_private_key": key, "enable_mtls": True,
+                       "verify_name_on_connect": True, "close_link_on_expiration": True}
     header = "// flexhil onboard Zenoh client: connects to the ground station router.\n"
     return header + json.dumps(cfg, indent=2) + "\n"
 
@@ -437,7 +478,9 @@ def plan_deploy(
     )
     rendered = {
         "profile.yaml": profile_text,
-        "zenoh-client.json5": render_zenoh_client(zenoh_template, opts.ground_router),
+        "zenoh-client.json5": render_zenoh_client(
+            zenoh_template, opts.ground_router,
+            remote_tls_paths(opts) if opts.tls_files else None, opts.max_rx_bytes),
         UNIT_NAME: render_unit(unit_template, opts),
         LAUNCHER_NAME: render_launcher(launcher_template, opts),
         "install-onboard.sh": installer,
@@ -445,6 +488,14 @@ def plan_deploy(
     for name, text in rendered.items():
         steps.append(Step(f"write:{name}", f"render {name}", write_path=f"{files}/{name}",
                           content=text))
+    if opts.tls_files:
+        # The service's own key and certificate and the CA's certificate (never the CA's key):
+        # staged 0600/0644, installed 0600/0644 under <prefix>/etc/security (0700).
+        ca, cert, key = opts.tls_files
+        for name, src, mode in (("ca.pem", ca, 0o644), ("identity.pem", cert, 0o644),
+                                ("identity.key", key, 0o600)):
+            steps.append(Step(f"copy:{name}", f"stage {name} (mode {mode:o})",
+                              write_path=f"{files}/security/{name}", source=src, mode=mode))
     rs = opts.remote_stage
     preflight = _PREFLIGHT.replace("{want}", f"{opts.python_tag}-{opts.arch}")
     steps += [

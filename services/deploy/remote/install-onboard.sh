@@ -58,6 +58,15 @@ with_timeout "$PREFIX/venv/bin/python" -m pip install --quiet --no-index --disab
 install -m 0644 "$STAGE/files/profile.yaml" "$PREFIX/etc/profile.yaml"
 install -m 0644 "$STAGE/files/zenoh-client.json5" "$PREFIX/etc/zenoh-client.json5"
 install -m 0755 "$STAGE/files/$LAUNCHER" "$PREFIX/bin/$LAUNCHER"
+# mtls: the service's certificate and its key (0600, readable by the service user only), and
+# the CA's certificate. The staged copy of the key is removed once installed.
+if [[ -f "$STAGE/files/security/identity.key" ]]; then
+  install -d -m 0700 "$PREFIX/etc/security"
+  install -m 0644 "$STAGE/files/security/ca.pem" "$PREFIX/etc/security/ca.pem"
+  install -m 0644 "$STAGE/files/security/identity.pem" "$PREFIX/etc/security/identity.pem"
+  install -m 0600 "$STAGE/files/security/identity.key" "$PREFIX/etc/security/identity.key"
+  rm -f "$STAGE/files/security/identity.key"
+fi
 
 if [[ $INIT == systemd ]]; then
   $SUDO install -m 0644 "$STAGE/files/$UNIT" "/etc/systemd/system/$UNIT"
