@@ -262,3 +262,26 @@ def test_cli_rejects_bad_router_with_exit_code(tmp_path: Path) -> None:
         capture_output=True, text=True, timeout=120, cwd=REPO,
     )
     assert r.returncode == 2, r.stderr
+
+
+def test_mtls_plan_ships_the_identity_with_a_0600_key(tmp_path) -> None:
+    key = tmp_path / "onboard.uav1.key"
+    key.write_text("KEY")
+    o = _opts(ground_router="tls/10.0.0.1:7447",
+              tls_files=(str(tmp_path / "ca.pem"), str(tmp_path / "c.pem"), str(key)),
+              max_rx_bytes=2_000_000)
+    steps = plan_deploy(o, UNIT, LAUNCHER, ZENOH_CLIENT, INSTALLER, "name: hil\n")
+    by = {s.name: s for s in steps}
+    assert by["copy:identity.key"].mode == 0o600 and by["copy:identity.key"].source == str(key)
+    assert by["copy:ca.pem"].mode == 0o644
+    assert not any("ca.key" in (s.source or "") for s in steps)
+    cfg = json.loads(strip_json5_comments(by["write:zenoh-client.json5"].content or ""))
+    tls = cfg["transport"]["link"]["tls"]
+    assert tls["connect_private_key"] == "/opt/flexhil/etc/security/identity.key"
+    assert tls["enable_mtls"] is True
+    assert cfg["transport"]["link"]["rx"]["max_message_size"] == 2_000_000
+    zenoh.Config.from_json5(by["write:zenoh-client.json5"].content or "")
+    cmd = service_command(o)
+    assert cmd[cmd.index("--zenoh-config") + 1] == "/opt/flexhil/etc/zenoh-client.json5"
+    with pytest.raises(DeployError, match="tls/"):
+        render_zenoh_client(ZENOH_CLIENT, "tcp/10.0.0.1:7447", ("a", "b", "c"))
