@@ -256,6 +256,7 @@ def router(
             err.print(f"zenoh router listening on {shown}"
                       + (f" (config {cfg_file}, access control on)" if acl else
                          f" (config {cfg_file})" if cfg_file else ""))
+            sys.stderr.flush()
             stop = threading.Event()
             install_stop_signals(stop)
             while not stop.wait(0.5):

@@ -24,10 +24,10 @@ def calls(monkeypatch: pytest.MonkeyPatch) -> list[dict[str, Any]]:
 
     def fake_run_cli(service: str, body: Any, profile: str, vehicle: Any, mode: Any,
                      connect: Any, listen: Any, log_level: str, sets: Any,
-                     overrides: Any = None) -> None:
+                     overrides: Any = None, zenoh_config: Any = None) -> None:
         seen.append(dict(service=service, body=body, profile=profile, vehicle=vehicle,
                          mode=mode, connect=connect, listen=listen, log_level=log_level,
-                         sets=sets, overrides=overrides))
+                         sets=sets, overrides=overrides, zenoh_config=zenoh_config))
 
     monkeypatch.setattr(cli, "run_cli", fake_run_cli)
     return seen
@@ -47,9 +47,10 @@ def test_common_and_own_options(calls: list[dict[str, Any]]) -> None:
     res = runner.invoke(app, ["--vehicle", "uav7", "--mode", "client", "-e", "tcp/1.2.3.4:1",
                               "-e", "tcp/1.2.3.4:2", "--listen", "tcp/0.0.0.0:9",
                               "--log-level", "DEBUG", "--set", "x.y=2", "--speed", "4",
-                              "--fresh"])
+                              "--fresh", "--zenoh-config", "deploy/zenoh/onboard-client.json5"])
     assert res.exit_code == 0, res.output
     [c] = calls
+    assert c["zenoh_config"] == "deploy/zenoh/onboard-client.json5"
     assert c["service"] == "thing" and c["body"] is _body and c["profile"] == "hil"
     assert c["vehicle"] == "uav7" and c["mode"] == "client" and c["log_level"] == "DEBUG"
     assert c["connect"] == ["tcp/1.2.3.4:1", "tcp/1.2.3.4:2"]

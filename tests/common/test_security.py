@@ -336,3 +336,43 @@ def test_zenoh_drops_what_the_onboard_may_not_receive(router: dict[str, object])
     finally:
         onboard.close()
         planner.close()
+
+
+def test_the_deployed_json5_configs_are_what_router_and_services_load(tmp_path: Path) -> None:
+    """``flexhil router --zenoh-config deploy/zenoh/ground-router.json5`` runs, and a service
+    session built from ``deploy/zenoh/onboard-client.json5`` (as the deployed unit does with
+    ``--zenoh-config``) reaches it."""
+    from common.runtime import zenoh_with_overrides
+
+    port = free_port("tcp")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("FLEXHIL_")}
+    env["PYTHONPATH"] = str(REPO)
+    log = tmp_path / "router.log"
+    with log.open("wb") as f:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", "router", "--zenoh-config",
+             str(REPO / "deploy/zenoh/ground-router.json5"),
+             "--listen", f"tcp/127.0.0.1:{port}"], stdout=f, stderr=subprocess.STDOUT,
+            cwd=REPO, env=env)
+    try:
+        base = load_profile("sim", catalog=REGISTRY).zenoh
+        zcfg = zenoh_with_overrides(base, connect=[f"tcp/127.0.0.1:{port}"],
+                                    config_file=str(REPO / "deploy/zenoh/onboard-client.json5"))
+        assert zcfg.mode == "client"  # from the file
+        bus = None
+        deadline = time.monotonic() + 20
+        while bus is None:
+            try:
+                bus = Bus(zcfg, service="onboard").open()
+            except BusError:
+                if time.monotonic() > deadline or proc.poll() is not None:
+                    pytest.fail(log.read_text())
+                time.sleep(0.3)
+        try:
+            assert "onboard" in bus.alive_services()
+        finally:
+            bus.close()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+    assert "ground-router.json5" in log.read_text(), log.read_text()
