@@ -593,19 +593,41 @@ def _inputs_fingerprint(profile: Any, catalog: Any, vehicle: str) -> str:
 
 
 def ensure_material(profile: Any, catalog: Any | None = None,
-                    vehicle: str | None = None) -> Material:
-    """The profile's material, created or brought up to date on first use (mtls only)."""
+                    vehicle: str | None = None, timeout_s: float = 60.0) -> Material:
+    """The profile's material, created or brought up to date on first use (mtls only).
+
+    Several processes may call this at once (``flexhil up`` starting services): an exclusive
+    lock on ``<dir>/.lock`` (deadline ``timeout_s``) makes one of them write, the others read.
+    """
+    import fcntl
+    import time
+
     cat = catalog if catalog is not None else profile.catalog
     veh = vehicle or profile.vehicle
     m = Material(profile.security.material_dir(profile.name))
-    current = None
-    try:
-        current = json.loads(m.manifest.read_text())
-    except (OSError, ValueError):
-        pass
-    if current is None or current.get("inputs") != _inputs_fingerprint(profile, cat, veh) \
-            or current.get("vehicle") != veh or not m.ca.is_file():
-        init_material(profile, cat, vehicle=veh)
+    m.root.mkdir(parents=True, exist_ok=True, mode=0o700)
+    with open(m.root / ".lock", "w") as lock:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    raise SecurityError(f"{m.root} stayed locked for {timeout_s:.0f} s (another "
+                                        "flexhil writing it?)") from None
+                time.sleep(0.05)
+        try:
+            current = None
+            try:
+                current = json.loads(m.manifest.read_text())
+            except (OSError, ValueError):
+                pass
+            if current is None or current.get("inputs") != _inputs_fingerprint(
+                    profile, cat, veh) or current.get("vehicle") != veh or not m.ca.is_file():
+                init_material(profile, cat, vehicle=veh)
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
     return m
 
 
