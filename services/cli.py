@@ -251,14 +251,14 @@ def router(
         elif not endpoints:
             endpoints = shown = ["tcp/127.0.0.1:7447"]
         audit = zenoh_log.capture(acl_audit=acl)
+        stop = threading.Event()
+        install_stop_signals(stop)
         with Router(endpoints, config_file=cfg_file):
             err = Console(stderr=True, soft_wrap=True)
             err.print(f"zenoh router listening on {shown}"
                       + (f" (config {cfg_file}, access control on)" if acl else
                          f" (config {cfg_file})" if cfg_file else ""))
             sys.stderr.flush()
-            stop = threading.Event()
-            install_stop_signals(stop)
             while not stop.wait(0.5):
                 pass
             if audit is not None and audit.denied:

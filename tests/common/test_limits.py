@@ -125,12 +125,16 @@ def test_the_bus_drops_oversized_and_excess_samples_and_keeps_going(
         assert rx.stats.of("mission/cmd").decode_errors == 1
         # A flood of commands: the burst passes, the rest is dropped, counted and logged.
         lim = topics.lookup("mission/cmd").limits
+        t0 = time.monotonic()
         for i in range(60):
             tx.publish("mission/cmd", MissionCmd(stamp=2.0 + i, command="abort"))
         deadline = time.monotonic() + 5
         stats = rx.stats.of("mission/cmd")
         while stats.received + stats.rate_limited < 61 and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert stats.rate_limited >= 60 - lim.burst - 5, stats
-        assert len(cmds) <= 1 + lim.burst + 5
+        # What the bucket may let through: the burst plus its refill while the flood arrived
+        # (a loaded machine spreads the flood's arrival out).
+        allowed = lim.burst + 1 + int((lim.rate_hz or 0) * (time.monotonic() - t0))
+        assert stats.rate_limited >= 60 - allowed, stats
+        assert stats.rate_limited > 0 and len(cmds) <= 1 + allowed
         assert any("rate limit" in r.message for r in caplog.records)

@@ -369,9 +369,10 @@ def test_the_deployed_json5_configs_are_what_router_and_services_load(tmp_path: 
                     pytest.fail(log.read_text())
                 time.sleep(0.3)
         try:
-            assert "onboard" in bus.alive_services()
+            assert bus.wait_alive("onboard", timeout_s=15)
         finally:
             bus.close()
+        assert _wait(lambda: "ground-router.json5" in log.read_text(), 10), log.read_text()
     finally:
         proc.terminate()
         proc.wait(timeout=10)
