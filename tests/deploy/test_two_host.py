@@ -183,9 +183,15 @@ def _two_host_profile(tmp_path: Path, hosts: netns.TwoHosts, router: str) -> Pat
     # PX4 SITL's two links, with the onboard one sent to the companion computer's cable address.
     vehicle.setdefault("mavlink", {})["links"] = [
         {"bind_port": 18570, "remote_host": "127.0.0.1", "remote_port": 14550, "name": "gcs"},
-        {"bind_port": 14580, "remote_host": hosts.onboard_ip("serial"), "remote_port": 14540,
-         "name": "onboard"},
+        # Bound to the ground's end of the cable: links bind a configured address (issue 15).
+        {"bind_host": hosts.ground_ip("serial"), "bind_port": 14580,
+         "remote_host": hosts.onboard_ip("serial"), "remote_port": 14540, "name": "onboard"},
     ]
+    # The onboard listens on its end of the cable only (udpin binds a configured address, not
+    # every interface: issue 15).
+    onboard = raw["services"].setdefault("onboard", {})
+    onboard["params"] = {**(onboard.get("params") or {}),
+                         "connection": f"udpin:{hosts.onboard_ip('serial')}:14540"}
     path = tmp_path / "sim-two-host.yaml"
     path.write_text(yaml.safe_dump(raw, sort_keys=False))
     return path
