@@ -36,6 +36,18 @@ class SensorError(FlexhilError):
     """A sensor model is misconfigured or received invalid input."""
 
 
+class LidarError(SensorError):
+    """A LIDAR data packet is malformed or foreign (truncated, bad block flag, wrong product).
+
+    ``reason`` is a short machine-readable code (``length``, ``flag``, ``product``,
+    ``return_mode``, ``azimuth``, ...) under which the driver counts the drop.
+    """
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(detail)
+        self.reason = reason
+
+
 class MapError(FlexhilError):
     """The occupancy map rejected an input or a file (e.g. a malformed ``.bt``)."""
 
