@@ -95,6 +95,7 @@ class Sweep:
     reflectivity : (N,) uint8.
     returns : points with a return (the others are no-return rays at ``max_range_m``).
     packets : packets that contributed.
+    missing_s : time the stream skipped within the sweep (lost packets), s.
     complete : the sweep began and ended at the cut azimuth (the first sweep after start, or
         one cut short by a gap in the stream, is not).
     """
@@ -107,6 +108,7 @@ class Sweep:
     returns: int
     packets: int
     complete: bool
+    missing_s: float = 0.0
 
 
 class SweepAssembler:
@@ -154,11 +156,13 @@ class SweepAssembler:
         self._reset()
         self._prev_beta: float | None = None
         self._prev_t: float | None = None
+        self._step_s: float | None = None
         self._started_at_cut = False
 
     def _reset(self) -> None:
         self._chunks: list[tuple[np.ndarray, ...]] = []
         self._packets = 0
+        self._missing_s = 0.0
         self._t_first: float | None = None
 
     def add(self, pkt: Packet, t_packet_s: float) -> list[Sweep]:
@@ -172,6 +176,15 @@ class SweepAssembler:
             log.debug("packet time jumped %.4f s: sweep cut short", t_packet_s - self._prev_t)
             out += self._close(complete=False)
             self._prev_beta = None
+        if self._prev_t is not None and self._step_s is not None:
+            # More than 1.5 packet periods since the last one: packets were lost.
+            dt = t_packet_s - self._prev_t
+            if dt > 1.5 * self._step_s:
+                self._missing_s += dt - self._step_s
+            else:
+                self._step_s = dt
+        elif self._prev_t is not None:
+            self._step_s = t_packet_s - self._prev_t
         self._prev_t = t_packet_s
         pp = packet_points(pkt, self.calibration)
         keep = np.ones(len(pp.valid), dtype=bool)
@@ -229,7 +242,7 @@ class SweepAssembler:
         return self._close(complete=False)
 
     def _close(self, complete: bool) -> list[Sweep]:
-        chunks, packets = self._chunks, self._packets
+        chunks, packets, missing = self._chunks, self._packets, self._missing_s
         self._reset()
         if not complete:
             self._started_at_cut = False
@@ -244,7 +257,7 @@ class SweepAssembler:
                       rings=np.concatenate([c[2] for c in chunks]).astype(np.uint8),
                       reflectivity=np.concatenate([c[3] for c in chunks]).astype(np.uint8),
                       returns=int(sum(int(c[4].sum()) for c in chunks)), packets=packets,
-                      complete=complete)]
+                      complete=complete, missing_s=missing)]
 
 
 #: Points of one full single-return VLP-16 sweep at 10 Hz (about 1808 sequences x 16).
