@@ -242,7 +242,10 @@ class Scan(Message):
     its own firing instant*: a sweep taken while moving is motion-distorted, as a real driver's
     output is.  ``times_s``: (N,) float32, s, each point's firing instant relative to ``stamp``
     (the end of the sweep, so the offsets lie in ``[-sweep period, 0]``).
-    ``sensor_pose``: the sensor's pose in the world (ENU) at ``stamp``.
+    ``sensor_pose``: the sensor's pose in the world (ENU) at ``stamp``, or ``None`` when the
+    producer does not know it (a real sensor's driver, the ``lidar`` service: the points are in
+    the sensor frame only, and a consumer that needs the pose takes it from an estimator's
+    ``scan/deskewed``).
     ``sensor_velocity_mps`` (world ENU, m/s) and ``sensor_angular_velocity_radps`` (sensor
     frame, rad/s), optional: the sensor's mean motion over the sweep as the producer knows it
     (the simulator: truth; a real driver: ``None``).  A consumer that maps with ``sensor_pose``
@@ -255,7 +258,7 @@ class Scan(Message):
 
     points: Points3f
     times_s: Float32Array
-    sensor_pose: Transform
+    sensor_pose: Transform | None
     sensor_model: str
     max_range_m: FiniteFloat = Field(gt=0.0)
     sensor_velocity_mps: Vec3 | None = None

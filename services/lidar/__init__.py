@@ -1,1 +1,1 @@
-"""The ``lidar`` service: Velodyne VLP-16 UDP packets in, ``scan`` out (not built yet)."""
+"""The ``lidar`` service: Velodyne VLP-16 UDP packets in, ``scan`` out."""

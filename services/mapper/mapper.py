@@ -230,6 +230,9 @@ class Mapper:
     # ------------------------------------------------------------------ scans
 
     def _check(self, scan: Scan) -> None:
+        if scan.sensor_pose is None:
+            raise ScanRejected("no_pose", f"scan from {scan.sensor_model} has no sensor pose "
+                               "(a driver's sensor-frame scan: map from scan/deskewed)")
         check_scan(scan.points, scan.sensor_pose.position, scan.sensor_pose.orientation,
                    scan.max_range_m, self.params.max_scan_points, self.max_abs_coord_m)
 

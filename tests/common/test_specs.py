@@ -90,12 +90,12 @@ def test_spec_roles_match_the_bus_calls(spec: ServiceSpec) -> None:
         assert set(getattr(spec, role)) == names, f"{spec.name}.{role}"
 
 
-def test_unbuilt_services_are_declared() -> None:
-    for name in ("lidar",):
-        spec = REGISTRY.get(name)
-        assert not spec.built and spec.cli is None and spec.note
-        assert spec.publishes
-    assert REGISTRY.get("lidar").publishes == ("scan",)
+def test_sensor_services_are_declared() -> None:
+    lidar = REGISTRY.get("lidar")
+    # The VLP-16 driver reads UDP only: nothing from the bus reaches it but the clock.
+    assert lidar.built and lidar.publishes == ("scan",) and lidar.subscribes == ()
+    assert "onboard" in lidar.hosts
+    assert all(s.built for s in REGISTRY.everyone())
     slam = REGISTRY.get("slam")
     assert slam.built and "pose/estimate" in slam.publishes
     assert {"scan", "imu"} <= set(slam.subscribes)

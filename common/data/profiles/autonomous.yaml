@@ -15,6 +15,9 @@ mission:
   autostart: false
 services:
   mocap: {host: ground, enabled: false}
+  # The VLP-16 driver: packets from the sensor (its destination IP, port 2368), scans out in
+  # the sensor frame; SLAM poses them.
+  lidar: {host: onboard}
   slam: {host: onboard}
   mapper: {host: ground}
   explorer: {host: ground}

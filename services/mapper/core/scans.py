@@ -75,6 +75,8 @@ def scan_to_world(scan: Scan) -> tuple[np.ndarray, np.ndarray]:
     or a de-skewed scan whose times are zero) all points take ``sensor_pose``.  No-return points
     keep their range from the origin, so de-skewing never brings one inside the sensor's range.
     """
+    if scan.sensor_pose is None:
+        raise ScanRejected("no_pose", "scan has no sensor pose (a driver's sensor-frame scan)")
     R = quat_to_matrix(scan.sensor_pose.orientation)
     t = np.asarray(scan.sensor_pose.position, dtype=np.float64)
     local = np.asarray(scan.points, dtype=np.float64)

@@ -41,7 +41,8 @@ class PacketClock:
         nearest to ``now``.  ``host``: the sensor's clock free-runs (a VLP-16 without GPS):
         its time is unwrapped across hours and offset onto the session clock by the smallest
         ``now - sensor`` seen (the transport latency floor); re-anchored when the two drift
-        apart by more than ``resync_s``.
+        apart by more than ``resync_s``.  Packets must come at the sensor's own pace: a source
+        running faster than real time (the simulator at ``speed`` > 1) needs ``sensor``.
     resync_s
         ``host``: largest tolerated disagreement, s.
     """
