@@ -28,9 +28,24 @@ def _options(
     duration: Annotated[
         float | None, typer.Option("--duration", help="sim: stop after this much sim time, s")
     ] = None,
+    lidar_output: Annotated[
+        str | None, typer.Option("--lidar-output", help="scan (publish `scan`) or packets "
+                                 "(send VLP-16 UDP packets, for the lidar driver)")
+    ] = None,
+    lidar_dest: Annotated[
+        str | None, typer.Option("--lidar-dest", help="packets: destination HOST:PORT "
+                                 "(default 127.0.0.1:2368)")
+    ] = None,
 ) -> Launch:
     """Run the world service (profile values overridden by the flags given)."""
     sets = [f"services.world.params.lidar.model={lidar}"] if lidar is not None else []
+    if lidar_output is not None:
+        sets.append(f"services.world.params.lidar.output={lidar_output}")
+    if lidar_dest is not None:
+        host, _, port = lidar_dest.rpartition(":")
+        if host:
+            sets.append(f"services.world.params.lidar.packets_host={host}")
+        sets.append(f"services.world.params.lidar.packets_port={port}")
     return Launch(overrides={"speed": speed, "scene": scene, "seed": seed, "mode": world_mode,
                              "max_sim_time_s": duration}, sets=sets)
 

@@ -7,10 +7,11 @@ time.  HIL profiles usually set ``scene: lab-pillars`` and keep the rest.
 
 from __future__ import annotations
 
+import ipaddress
 import math
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from services.vehicle.params import VehicleParams
 
@@ -66,6 +67,16 @@ class LidarParams(_Strict):
     threads: int | None = Field(
         None, ge=1, le=64, description="Ray-casting threads (default: CPU count)."
     )
+    output: Literal["scan", "packets"] = Field(
+        "scan", description="scan: publish `scan` on the bus; packets: stand in for a real "
+        "VLP-16 and send its UDP data packets to packets_host:packets_port instead (fired as "
+        "the real sensor fires: clockwise, lasers 2.304 us apart), for the `lidar` driver.",
+    )
+    packets_host: str = Field(
+        "127.0.0.1", description="packets: destination IPv4 address (the sensor's "
+        "destination IP).",
+    )
+    packets_port: int = Field(2368, ge=1, le=65535, description="packets: destination port.")
 
     @field_validator("vertical_fov_deg")
     @classmethod
@@ -73,6 +84,25 @@ class LidarParams(_Strict):
         if not (-90.0 <= v[0] <= v[1] <= 90.0):
             raise ValueError(f"vertical_fov_deg {v} must satisfy -90 <= low <= high <= 90")
         return v
+
+    @field_validator("packets_host")
+    @classmethod
+    def _ipv4(cls, v: str) -> str:
+        try:
+            ipaddress.IPv4Address(v)
+        except ValueError:
+            raise ValueError(f"{v!r} is not an IPv4 address") from None
+        return v
+
+    @model_validator(mode="after")
+    def _packets_need_vlp16(self) -> LidarParams:
+        if self.output == "packets" and self.model != "vlp16":
+            raise ValueError(f"output 'packets' sends VLP-16 packets: model must be vlp16, "
+                             f"not {self.model}")
+        if self.output == "packets" and self.max_range_m is not None \
+                and self.max_range_m > 131.0:
+            raise ValueError("output 'packets': a VLP-16 packet carries ranges up to 131 m")
+        return self
 
 
 class ImuParams(_Strict):

@@ -16,6 +16,10 @@ its firing instant (the poses of the last sweep, kept in a
 instant with its time offset, and the message carries the pose at the stamp (the sweep's end)
 and the sweep's mean motion; see :class:`common.messages.Scan`.
 
+With ``lidar.output: packets`` the LIDAR stands in for a real VLP-16 instead of publishing
+``scan``: it fires as the manual describes and its sweeps leave as UDP data packets for the
+``lidar`` driver (:mod:`services.world.packets`).
+
 pybullet (``p.DIRECT``, headless; :mod:`services.world.bullet`) holds the scene's collision
 primitives (cylinders, spheres, boxes, meshes; the ground is left to the vehicle model) and the
 vehicle's body cylinder; Embree casts the rays (:mod:`services.world.core.lidar`).
@@ -41,8 +45,9 @@ from services.scene import Scene, load_scene
 from services.world.bullet import BulletScene
 from services.world.core.contact import CollisionTracker, Contact
 from services.world.core.imu import ImuModel, ImuSpec
-from services.world.core.lidar import Lidar, RayCaster, make_sensor
+from services.world.core.lidar import Lidar, RayCaster, make_sensor, vlp16_manual_model
 from services.world.core.trajectory import PoseHistory, PoseTrack
+from services.world.packets import PacketSink
 from services.world.params import Params
 
 log = logging.getLogger(__name__)
@@ -69,9 +74,12 @@ class ScanWorker:
     point times); the message carries the pose at the stamp and the mean sweep motion.
     """
 
-    def __init__(self, lidar: Lidar, publish: Publish, max_range_m: float, name: str) -> None:
+    def __init__(self, lidar: Lidar, publish: Publish, max_range_m: float, name: str,
+                 sink: PacketSink | None = None) -> None:
         self.lidar = lidar
         self.publish = publish
+        #: With a sink (``lidar.output: packets``) sweeps go out as VLP-16 packets, not `scan`.
+        self.sink = sink
         self.max_range_m = max_range_m
         self.name = name
         self.seq = 0
@@ -105,6 +113,10 @@ class ScanWorker:
                     log.warning("scan at t=%.3f skipped: %s", stamp, exc)
                     continue
                 self.cast_s += time.perf_counter() - t0
+                if self.sink is not None:
+                    self.sink.submit(sw, stamp)
+                    self.seq += 1
+                    continue
                 msg = Scan(stamp=stamp, points=sw.points, times_s=sw.times_s, rings=sw.rings,
                            sensor_model=self.name, max_range_m=self.max_range_m, seq=self.seq,
                            sensor_pose=Transform(position=tuple(sw.position),
@@ -132,11 +144,30 @@ class ScanWorker:
         except queue.Full:
             log.warning("scan worker busy at shutdown")
         self._thread.join(timeout_s)
+        if self.sink is not None:
+            log.info("VLP-16 packets: %d sent (%d sweeps) to %s:%d, %d errors",
+                     self.sink.sent, self.sink.sweeps, *self.sink.dest, self.sink.errors)
+            self.sink.close()
+
+
+def make_scan_worker(params: Params, lidar: Lidar, publish: Publish,
+                     speed: float | None = None) -> ScanWorker:
+    """The scan worker of ``lidar``: publishing `scan`, or sending VLP-16 packets when
+    ``params.lidar.output`` is ``packets`` (paced at ``speed``, default ``params.speed``)."""
+    sink = None
+    if params.lidar.output == "packets":
+        sink = PacketSink(lidar.model, params.lidar.packets_host, params.lidar.packets_port,
+                          params.speed if speed is None else speed)
+        log.info("LIDAR output: VLP-16 packets to udp %s:%d instead of `scan`",
+                 params.lidar.packets_host, params.lidar.packets_port)
+    return ScanWorker(lidar, publish, lidar.model.max_range_m, lidar.model.name, sink)
 
 
 def make_lidar(params: Params, scene: Scene) -> tuple[Lidar, RayCaster]:
     """The LIDAR of ``params`` over ``scene`` (noise seeded with ``params.seed``)."""
     model = make_sensor(params.lidar)
+    if params.lidar.output == "packets":
+        model = vlp16_manual_model(model)
     caster = RayCaster(scene, threads=params.lidar.threads)
     return Lidar(model, caster, np.random.default_rng([params.seed, 1])), caster
 
@@ -196,10 +227,12 @@ class SimLoop:
     publish : called for every outgoing message.
     vehicle : the simulated vehicle (``SimVehicle``-like: ``step``, ``state``, ``on_collision``,
         ``close``); default: a new :class:`~services.vehicle.api.SimVehicle`.
+    speed : the real-time factor :meth:`run` will pace at (default ``params.speed``): what the
+        LIDAR's packet output (``lidar.output: packets``) paces its sends by.
     """
 
     def __init__(self, params: Params, scene: Scene, publish: Publish,
-                 vehicle: Any | None = None) -> None:
+                 vehicle: Any | None = None, speed: float | None = None) -> None:
         self.params = params
         self.scene = scene
         self.publish = publish
@@ -225,8 +258,7 @@ class SimLoop:
             if params.lidar.enabled:
                 lidar, caster = make_lidar(params, scene)
                 self._closers.append(caster.close)
-                self.worker = ScanWorker(lidar, publish, lidar.model.max_range_m,
-                                         lidar.model.name)
+                self.worker = make_scan_worker(params, lidar, publish, speed)
                 self._closers.insert(0, self.worker.close)
                 self.scan_rate_hz = lidar.model.rate_hz
                 # Two sweeps of sensor poses: the sweep being cast and some margin.
@@ -374,7 +406,7 @@ class Twin:
             except BaseException:
                 self.bullet.close()
                 raise
-            self.worker = ScanWorker(lidar, publish, lidar.model.max_range_m, lidar.model.name)
+            self.worker = make_scan_worker(params, lidar, publish, speed=1.0)
             self.scan_rate_hz = lidar.model.rate_hz
         # Sensor poses of the last sweeps, from the poses received (the twin's trajectory).
         self.history = PoseHistory(2.0 / self.scan_rate_hz + 0.1)
@@ -452,7 +484,7 @@ def run(ctx: Any) -> None:
         ctx.bus.publish(topic, msg)
 
     if mode == "sim":
-        loop = SimLoop(params, scene, publish)
+        loop = SimLoop(params, scene, publish, speed=float(speed))
         try:
             stats = loop.run(ctx.stop, speed=float(speed), max_sim_time_s=params.max_sim_time_s)
             log.info("sim done: %.1f s sim in %.1f s wall (rtf %.2f), %d scans, %d collisions",

@@ -79,6 +79,8 @@ class SensorModel:
     dropout_prob : probability that a ray returns nothing at all.
     fire_s : (R,) float64 firing instant of each ray after the sweep's start, s, in
         ``[0, 1 / rate_hz)``; ``None``: all at once.
+    origins : (R, 3) float64 origin of each ray in the sensor frame, m (a laser's offset from
+        the sensor origin); ``None``: all at the origin.
     """
 
     name: str
@@ -91,6 +93,7 @@ class SensorModel:
     dropout_prob: float
     info: dict[str, Any] = field(default_factory=dict)
     fire_s: npt.NDArray[np.float64] | None = None
+    origins: npt.NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
         if self.dirs.ndim != 2 or self.dirs.shape[1] != 3 or len(self.dirs) == 0:
@@ -111,6 +114,10 @@ class SensorModel:
         if len(self.fire_s) != len(self.dirs) or not np.isfinite(self.fire_s).all() or (
                 self.fire_s.min() < 0 or self.fire_s.max() >= self.period_s):
             raise SensorError(f"sensor {self.name}: fire_s must be (R,) in [0, period)")
+        if self.origins is not None:
+            self.origins = np.asarray(self.origins, dtype=np.float64)
+            if self.origins.shape != self.dirs.shape or not np.isfinite(self.origins).all():
+                raise SensorError(f"sensor {self.name}: origins must be (R, 3), finite")
         self._dirs32 = np.ascontiguousarray(self.dirs, dtype=np.float32)
         # Rays fire in groups (16 VLP-16 channels at once): poses are interpolated per group.
         self._fire_groups, self._fire_index = np.unique(self.fire_s, return_inverse=True)
@@ -155,6 +162,46 @@ def vlp16_pattern(azimuth_step_deg: float = 0.2) -> tuple[np.ndarray, np.ndarray
     A, E = np.meshgrid(az, elev, indexing="ij")
     rings = np.tile(np.arange(16, dtype=np.uint8), n_az)
     return _spherical(E.ravel(), A.ravel()), rings
+
+
+def vlp16_manual_model(base: SensorModel, sequences: int = 1800) -> SensorModel:
+    """The VLP-16 of ``base`` (range, rate, noise) fired as the real sensor fires.
+
+    What the packet output needs (:mod:`services.protocols.velodyne`): the rotor turns
+    clockwise seen from above (azimuth ``a`` from forward, FLU direction ``(cos w cos a,
+    -cos w sin a, sin w)``), ``sequences`` firing sequences a turn, the 16 lasers of a sequence
+    one after the other in laser-id order (elevations -15, +1, -13, +3 ...) each 2.304/55.296
+    of a sequence after the previous and that much further round, each from its origin
+    ``VERTICAL_OFFSET_M`` above the sensor's.  Rays are sequence-major, laser-id-minor (ray
+    ``16 f + j``); ``rings`` rank the lasers by elevation (0 the lowest), as the driver's do.
+    """
+    from services.protocols.velodyne.layout import (
+        ELEVATION_DEG,
+        FIRING_US,
+        LASERS,
+        RING_OF_LASER,
+        SEQUENCE_US,
+        VERTICAL_OFFSET_M,
+    )
+
+    if sequences % 24:
+        raise SensorError(f"VLP-16 packets carry 24 sequences: {sequences} a turn is not whole")
+    f = np.arange(sequences, dtype=np.float64)[:, None]
+    j = np.arange(LASERS)[None, :]
+    phase = f + j * (FIRING_US / SEQUENCE_US)  # in sequences since the turn began
+    alpha = np.radians(phase * (360.0 / sequences)).ravel()
+    omega = np.broadcast_to(np.radians(ELEVATION_DEG)[j], phase.shape).ravel()
+    dirs = np.column_stack([np.cos(omega) * np.cos(alpha), -np.cos(omega) * np.sin(alpha),
+                            np.sin(omega)])
+    origins = np.zeros_like(dirs)
+    origins[:, 2] = np.tile(VERTICAL_OFFSET_M, sequences)
+    info = {**base.info, "firing": "vlp16-manual", "sequences": sequences,
+            "azimuth_step_deg": 360.0 / sequences}
+    return SensorModel(
+        name=base.name, dirs=dirs, rings=np.tile(RING_OF_LASER, sequences).astype(np.uint8),
+        max_range_m=base.max_range_m, min_range_m=base.min_range_m, rate_hz=base.rate_hz,
+        range_noise_m=base.range_noise_m, dropout_prob=base.dropout_prob, info=info,
+        fire_s=(phase * (base.period_s / sequences)).ravel(), origins=origins)
 
 
 def hokuyo_slipring_pattern(
@@ -439,11 +486,22 @@ class Lidar:
         except ValueError as exc:
             raise SensorError(f"scan orientation: {exc}") from exc
         world_dirs = m._dirs32 @ R.T.astype(np.float32)
-        dist = self.caster.cast(p, world_dirs, m.max_range_m)
+        origins = p if m.origins is None else p + m.origins @ R.T
+        dist = self.caster.cast(origins, world_dirs, m.max_range_m)
         keep, rng_m = self._returns(dist)
-        pts = (m.dirs[keep] * rng_m[keep, None]).astype(np.float32)
+        pts = self._points(keep, rng_m, np.isfinite(dist))
         self.scans += 1
         return pts, m.rings[keep]
+
+    def _points(self, keep: npt.NDArray[np.bool_], rng_m: npt.NDArray[np.float64],
+                hit: npt.NDArray[np.bool_]) -> npt.NDArray[np.float32]:
+        """(N, 3) sensor-frame points of the kept rays: a hit from its ray's origin, a
+        no-return ray from the sensor origin (so its range stays >= ``max_range_m``)."""
+        m = self.model
+        pts = m.dirs[keep] * rng_m[keep, None]
+        if m.origins is not None:
+            pts += np.where(hit[keep, None], m.origins[keep], 0.0)
+        return pts.astype(np.float32)
 
     def sweep(self, track: Any, stamp_s: float) -> Sweep:
         """One sweep ending at ``stamp_s``, each ray cast from the pose at its firing instant.
@@ -464,15 +522,20 @@ class Lidar:
         idx = m._fire_index
         mats = rot_g.as_matrix().astype(np.float32)
         world_dirs = np.einsum("rij,rj->ri", mats[idx], m._dirs32)
-        dist = self.caster.cast(pos_g[idx], world_dirs, m.max_range_m)
+        origins = pos_g[idx]
+        if m.origins is not None:
+            origins = origins + np.einsum("rij,rj->ri", mats[idx], m.origins)
+        dist = self.caster.cast(origins, world_dirs, m.max_range_m)
         keep, rng_m = self._returns(dist)
-        pts = (m.dirs[keep] * rng_m[keep, None]).astype(np.float32)
+        hit = np.isfinite(dist)
+        pts = self._points(keep, rng_m, hit)
         p_end, r_end = track.at([stamp_s])
         v, w = track.mean_motion(stamp_s - m.period_s, stamp_s)
         self.scans += 1
         return Sweep(points=pts, rings=m.rings[keep], times_s=times[keep].astype(np.float32),
                      position=p_end[0], orientation=r_end.as_quat()[0], velocity_mps=v,
-                     angular_velocity_radps=w)
+                     angular_velocity_radps=w, ray_index=np.flatnonzero(keep),
+                     ranges_m=np.where(hit, rng_m, np.inf)[keep])
 
 
 @dataclass(frozen=True)
@@ -487,6 +550,9 @@ class Sweep:
     position, orientation : (3,) m and (4,) xyzw, sensor pose (sensor -> world) at the stamp.
     velocity_mps : (3,) m/s, mean velocity of the sensor origin over the sweep, world frame.
     angular_velocity_radps : (3,) rad/s, mean angular velocity over the sweep, sensor frame.
+    ray_index : (N,) int64 ray of the model each point comes from (None: unknown).
+    ranges_m : (N,) float64 measured range along each point's ray from its origin, m; ``inf``
+        for a no-return ray (None: unknown).
     """
 
     points: npt.NDArray[np.float32]
@@ -496,3 +562,5 @@ class Sweep:
     orientation: npt.NDArray[np.float64]
     velocity_mps: npt.NDArray[np.float64]
     angular_velocity_radps: npt.NDArray[np.float64]
+    ray_index: npt.NDArray[np.int64] | None = None
+    ranges_m: npt.NDArray[np.float64] | None = None
