@@ -54,6 +54,15 @@ services:
     command: ["world", "--profile", "${FLEXHIL_PROFILE:-sim}",
               "--connect", "tcp/zenoh-router:7447", "--mode", "client"]
 
+  # The VLP-16 driver: the sensor sends its UDP data packets to the host's port 2368.
+  lidar:
+    <<: *flexhil
+    profiles: [autonomous]
+    ports:
+      - "2368:2368/udp"
+    command: ["lidar", "--profile", "${FLEXHIL_PROFILE:-sim}",
+              "--connect", "tcp/zenoh-router:7447", "--mode", "client"]
+
   mocap:
     <<: *host-network
     profiles: [hil, hil-slam]

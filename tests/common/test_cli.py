@@ -36,7 +36,7 @@ def test_each_service_takes_the_common_flags(svc: str) -> None:
         assert flag in out.stdout, f"{svc} lacks {flag}"
 
 
-def test_unbuilt_service_says_so_and_fails() -> None:
-    out = _cli("lidar", "--profile", "autonomous")
-    assert out.returncode != 0
-    assert "not built yet" in out.stderr
+def test_a_bad_lidar_address_exits_2_naming_the_field() -> None:
+    out = _cli("lidar", "--profile", "autonomous", "--host", "not-an-ip")
+    assert out.returncode == 2, out.stderr
+    assert "host" in out.stderr and "not-an-ip" in out.stderr
