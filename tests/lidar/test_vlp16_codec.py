@@ -272,3 +272,33 @@ def test_the_host_clock_follows_the_latency_floor_and_resyncs() -> None:
     assert d.resolve(50_000, 10.15) == pytest.approx(10.15)
     # A jump (sensor rebooted) re-anchors.
     assert c.resolve(9_000_000, 101.0) == pytest.approx(101.0) and c.resyncs == 1
+
+
+def _dual_stream(turns: int = 2) -> list[bytes]:
+    # Pairs of blocks share their azimuth (and firings): last return, then strongest.
+    packets = []
+    az = 0
+    for _ in range(turns * 1800 // 12):
+        blocks = []
+        for _ in range(6):
+            last = [(5000, 10)] * 32
+            strongest = [(4000, 200)] * 32
+            blocks += [(az, last), (az, strongest)]
+            az = (az + 40) % 36000
+        packets.append(build_packet(blocks, 0, return_mode=0x39))
+    return packets
+
+
+@pytest.mark.parametrize(("keep", "ranges"), [("last", {10.0}), ("strongest", {8.0}),
+                                              ("both", {8.0, 10.0})])
+def test_dual_return_sweeps_keep_the_returns_asked_for(keep: str, ranges: set) -> None:
+    asm = SweepAssembler(dual_return=keep)  # type: ignore[arg-type]
+    out = []
+    seq_s = 110.592e-6  # a pair of blocks (two sequences) every 110.592 us
+    for i, p in enumerate(_dual_stream()):
+        out += asm.add(parse_packet(p), 1.0 + i * 6 * seq_s)
+    assert len(out) == 1 and out[0].complete
+    s = out[0]
+    assert len(s.points) == 1800 * 16 * (2 if keep == "both" else 1)
+    r = np.linalg.norm(s.points, axis=1)
+    assert {round(float(x), 1) for x in np.unique(np.round(r, 1))} == ranges
