@@ -53,6 +53,7 @@ class PacketSink:
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._q: queue.Queue[list[bytes] | None] = queue.Queue(2)
         self._stop = threading.Event()
+        self._closing = False
         self._thread = threading.Thread(target=self._loop, name="vlp16-packets", daemon=True)
         self._thread.start()
 
@@ -83,6 +84,8 @@ class PacketSink:
                 self._q.put_nowait(pk)
                 return
             except queue.Full:
+                if self._closing:
+                    return
                 try:
                     self._q.get_nowait()
                     log.debug("packet sender behind: a sweep dropped")
@@ -101,9 +104,10 @@ class PacketSink:
             gap = period_wall / len(pk)
             start = time.monotonic()
             for i, p in enumerate(pk):
-                # Pace like the sensor; with the next sweep waiting, catch up at once.
+                # Pace like the sensor; with the next sweep waiting (or closing), catch up.
                 delay = start + i * gap - time.monotonic()
-                if delay > 0 and self._q.empty() and self._stop.wait(delay):
+                if delay > 0 and self._q.empty() and not self._closing and \
+                        self._stop.wait(delay):
                     return
                 try:
                     self._sock.sendto(p, self.dest)
@@ -116,7 +120,13 @@ class PacketSink:
             self.sweeps += 1
 
     def close(self, timeout_s: float = 2.0) -> None:
-        """Stop the sender (packets still queued are dropped) and close the socket."""
+        """Send what is queued (unpaced, within ``timeout_s``), stop, close the socket."""
+        self._closing = True
+        try:
+            self._q.put(None, timeout=timeout_s)
+        except queue.Full:
+            pass
+        self._thread.join(timeout_s)
         self._stop.set()
         self._thread.join(timeout_s)
         self._sock.close()

@@ -5,6 +5,7 @@ sends them over real UDP instead of publishing ``scan``."""
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -108,17 +109,26 @@ def test_the_sim_loop_sends_packets_instead_of_publishing_scan(udp_port: int) ->
     rx = threading.Thread(target=receive, daemon=True)
     rx.start()
     try:
-        loop.run(threading.Event(), speed=1.0, max_sim_time_s=0.75)
+        loop.run(threading.Event(), speed=1.0, max_sim_time_s=1.05)
     finally:
-        loop.close()
+        loop.close()  # sends the sweeps still queued
+        # Let the receiver drain its socket: until no new scan for half a second (bounded).
+        deadline, seen, quiet_since = time.monotonic() + 10.0, -1, time.monotonic()
+        while time.monotonic() < deadline and time.monotonic() - quiet_since < 0.5:
+            if len(scans) != seen:
+                seen, quiet_since = len(scans), time.monotonic()
+            time.sleep(0.05)
         stop.set()
         rx.join(10)
         sock.close()
     assert drivers and drivers[0].stats.dropped == {}
     assert "scan" not in out and len(out["imu"]) >= 60
-    # Seven sweeps by 0.7 s, the first from azimuth 0 (whole), each closed when the next
-    # begins; the sender paces each over the following period: at least five whole ones.
-    assert len(scans) >= 5
+    # Ten sweeps by 1.0 s, the first from azimuth 0 (whole), each closed when the next begins
+    # (the last stays open), all sent before the world closes: nine whole ones, unless this
+    # loaded machine let the receive buffer overflow (a sweep with a gap is withheld).
+    st = drivers[0].stats
+    assert len(scans) + st.sweeps_dropped["incomplete"] >= 9
+    assert len(scans) >= 5, st.as_dict()
     for s in scans:
         assert len(s.points) == 28800 and s.sensor_pose is None
         assert s.times_s.min() > -0.1 and s.times_s.max() == 0.0
