@@ -46,7 +46,11 @@ def test_two_processes_exchange_messages_and_survive_garbage(zenoh_endpoint, pro
     lines = [json.loads(x) for x in out.splitlines() if x.strip()]
     poses = [x["pose"] for x in lines if "pose" in x]
     scans = [x for x in lines if "scan" in x]
-    assert poses == [[float(i), 2.0 * i, 1.5] for i in range(20)]
+    # Poses are latest-value (congestion drops old ones, issue 15): under load a few may be
+    # gone, but what arrives is intact and in order.
+    expected = [[float(i), 2.0 * i, 1.5] for i in range(20)]
+    assert len(poses) >= 10 and all(p in expected for p in poses), poses
+    assert [p[0] for p in poses] == sorted({p[0] for p in poses}), poses
     assert scans == [{"scan": 100, "sum": float(sum(range(300)))}]
     final = lines[-1]
     assert final["ok"] is True
