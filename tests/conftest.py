@@ -60,6 +60,10 @@ def env() -> dict[str, str]:
     return e
 
 
+#: Environment override of every profile's ``security.mode`` (common.config's env layering).
+SECURITY_ENV = "FLEXHIL_SECURITY__MODE"
+
+
 def pytest_sessionstart(session: pytest.Session) -> None:
     """Compile numba kernels once, into their on-disk cache, before any test starts a service.
 
@@ -72,6 +76,11 @@ def pytest_sessionstart(session: pytest.Session) -> None:
     import tempfile
 
     os.environ["XDG_CONFIG_HOME"] = tempfile.mkdtemp(prefix="flexhil-test-config-")
+    # The hil, hil-slam and autonomous profiles default to mTLS (issue 15); tests of mocap,
+    # twin, lidar and the like use those profiles with plain loopback sessions of their own.
+    # Tests of security itself (tests/common/test_security.py, the hil system test) drop this
+    # variable (and every FLEXHIL_ one) for the processes they start: see SECURITY_ENV.
+    os.environ[SECURITY_ENV] = "off"
 
     for module in ("services.vehicle.core.control", "services.occupancy"):
         try:

@@ -33,6 +33,13 @@ REPO = Path(__file__).resolve().parents[2]
 pytestmark = [pytest.mark.integration]
 
 
+@pytest.fixture(autouse=True)
+def _profile_security_defaults(monkeypatch: pytest.MonkeyPatch) -> None:
+    """These tests are about the profiles' own security: drop the session's plain override
+    (tests/conftest.py)."""
+    monkeypatch.delenv("FLEXHIL_SECURITY__MODE", raising=False)
+
+
 def _profile(root: Path, port: int) -> object:
     return load_profile("hil", sets=[f"security.dir={root}", f"security.port={port}"],
                         catalog=REGISTRY)

@@ -7,6 +7,7 @@ read back from the run directory's ``summary.json``, ``trajectory.tum`` and ``ma
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -28,7 +29,10 @@ def _up(profile: str, run_dir: Path, sets: list[str], *extra: str, timeout_s: fl
             *extra]
     for s in sets:
         argv += ["--set", s]
-    return subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=timeout_s)
+    # The profiles' own security defaults (hil: mTLS), not the test session's plain override.
+    env = {k: v for k, v in os.environ.items() if k != "FLEXHIL_SECURITY__MODE"}
+    return subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=timeout_s,
+                          env=env)
 
 
 def _logs(run_dir: Path) -> str:
