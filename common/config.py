@@ -50,7 +50,10 @@ PROFILES: tuple[str, ...] = ("sim", "sim-slam", "hil", "hil-slam", "autonomous")
 ENV_PREFIX = "FLEXHIL_"
 # Variables that configure tooling, not the profile.
 _ENV_RESERVED = {"FLEXHIL_PROFILE_DIR", "FLEXHIL_LOG_LEVEL", "FLEXHIL_RUNS_DIR", "FLEXHIL_PROFILE",
-                 "FLEXHIL_VENV", "FLEXHIL_VEHICLE_NAME"}
+                 "FLEXHIL_VENV", "FLEXHIL_VEHICLE_NAME",
+                 # common.runtime (stop with the mission driver) and docker-compose.yml's own
+                 # settings (world speed, the mission container's user).
+                 "FLEXHIL_EXIT_WITH", "FLEXHIL_SPEED", "FLEXHIL_UID", "FLEXHIL_GID"}
 
 __all__ = ["Host"]
 

@@ -7,7 +7,7 @@ import logging
 import os
 import signal
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -22,6 +22,10 @@ log = logging.getLogger(__name__)
 LOG_FORMAT = "%(asctime)s %(levelname)-7s %(name)s: %(message)s"
 #: Marks the log line with a service's publication counts (see :func:`published_counts`).
 PUBLISHED_TAG = "published="
+#: Environment variable naming a bus user (e.g. ``supervisor``) whose liveliness token ends this
+#: process when it goes away: a service of ``docker-compose.yml`` stops with the mission driver,
+#: so that ``docker compose up`` returns when the mission is over (see :func:`stop_when_gone`).
+EXIT_WITH_ENV = "FLEXHIL_EXIT_WITH"
 
 
 def published_counts(bus: Bus) -> dict[str, int]:
@@ -84,6 +88,57 @@ def install_stop_signals(stop: threading.Event) -> None:
     signal.signal(signal.SIGTERM, _handler)
 
 
+def stop_when_gone(bus: Bus, service: str, stop: threading.Event) -> Any:
+    """Set ``stop`` when ``service``'s liveliness token, once seen, goes away.
+
+    Tokens of every vehicle count (``flexhil/*/alive/<service>``), so a router, which serves
+    all vehicles, can use it too.  A token that was never seen never stops anything: a process
+    started before the one it follows waits for it.
+
+    Parameters
+    ----------
+    bus
+        An open bus.
+    service
+        Name of the bus user to follow (``supervisor``: ``flexhil mission``/``up``).
+    stop
+        The event the process's main loop waits on.
+
+    Returns
+    -------
+    Any
+        The liveliness subscriber (closed with the bus).
+    """
+    import zenoh
+
+    from common import keys
+
+    seen: set[str] = set()
+
+    def _on(sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        if sample.kind == zenoh.SampleKind.PUT:
+            if not seen:
+                log.info("following %s (%s): stopping when it goes", service, key)
+            seen.add(key)
+        elif key in seen:
+            log.info("%s went away (%s): stopping", service, key)
+            stop.set()
+
+    sub = bus.session.liveliness().declare_subscriber(
+        f"{keys.PREFIX}/*/alive/{service}", _on, history=True)
+    bus._entities.append(sub)
+    return sub
+
+
+def follow_from_env(bus: Bus, stop: threading.Event,
+                    env: Mapping[str, str] | None = None) -> None:
+    """:func:`stop_when_gone` for the service named by ``$FLEXHIL_EXIT_WITH``, when set."""
+    name = (os.environ if env is None else env).get(EXIT_WITH_ENV, "").strip()
+    if name:
+        stop_when_gone(bus, name, stop)
+
+
 def run_service(
     name: str,
     body: Callable[[ServiceContext], None],
@@ -117,6 +172,7 @@ def run_service(
     stop = stop or threading.Event()
     install_stop_signals(stop)
     with Bus(zcfg, vehicle=veh, service=name) as bus:
+        follow_from_env(bus, stop)
         clock = make_clock(prof, bus)
         ctx = ServiceContext(name=name, profile=prof, params=params, bus=bus, clock=clock,
                              stop=stop, vehicle=veh, overrides=extra)

@@ -1,5 +1,5 @@
-"""The ``flexhil`` command: one subcommand per service, plus config, topics, bench, router, up,
-demo, record, replay.
+"""The ``flexhil`` command: one subcommand per service, plus config, topics, bench, router,
+status, up, demo, mission, record, replay.
 
 The services come from the registry (``services/registry.py``): each spec names its typer app,
 imported here; a spec that is not built, or whose app cannot be imported, becomes a command that
@@ -202,19 +202,54 @@ def router(
 ) -> None:
     """Run a Zenoh router (the Python session in router mode) until Ctrl-C/SIGTERM."""
     from common.bus import Router
-    from common.runtime import install_stop_signals, setup_logging
+    from common.runtime import follow_from_env, install_stop_signals, setup_logging
 
     setup_logging(log_level)
     stop = threading.Event()
     install_stop_signals(stop)
     endpoints = list(listen or ["tcp/127.0.0.1:7447"])
     try:
-        with Router(endpoints):
+        with Router(endpoints) as r:
+            # $FLEXHIL_EXIT_WITH: docker-compose.yml's router stops with the mission driver.
+            follow_from_env(r.bus, stop)
             console.print(f"zenoh router listening on {', '.join(endpoints)}")
             while not stop.wait(0.5):
                 pass
     except FlexhilError as exc:
         fail(str(exc), 1)
+
+
+@app.command("status")
+def status(
+    service: Annotated[list[str] | None, typer.Option(
+        "--service", "-s", help="service that must be alive (repeatable); none: only check "
+        "that the router answers")] = None,
+    connect: Annotated[list[str] | None, typer.Option(
+        "--connect", "-e", help="router endpoint")] = None,
+    vehicle: Annotated[str | None, typer.Option(
+        "--vehicle", help="vehicle whose tokens count (default: any)")] = None,
+    timeout_s: Annotated[float, typer.Option(
+        "--timeout", help="deadline of one liveliness query, s")] = 3.0,
+    wait_s: Annotated[float, typer.Option(
+        "--wait", help="retry for up to this many seconds while a service is missing")] = 0.0,
+) -> None:
+    """Which services are alive (liveliness tokens); exit 1 if a --service is not.
+
+    The compose healthchecks run the same check as ``python -m common.health``, which skips
+    loading this CLI.
+    """
+    from common.errors import BusError
+    from common.health import check
+
+    endpoints = list(connect or ["tcp/127.0.0.1:7447"])
+    try:
+        ok, alive = check(service or [], endpoints, vehicle, timeout_s, wait_s)
+    except BusError as exc:
+        fail(str(exc), 1)
+        return
+    console.print("alive: " + (", ".join(sorted(alive)) or "none"))
+    if not ok:
+        fail("not alive: " + ", ".join(sorted(set(service or []) - alive)), 1)
 
 
 def _mount_optional(module: str, name: str, help_text: str) -> None:
@@ -238,6 +273,8 @@ _mount_services()
 _mount_optional("services.deploy.cli", "deploy", "Deploy the onboard service to a vehicle.")
 _mount_optional("services.supervisor.cli", "up", "Start a profile's services and supervise them.")
 _mount_optional("services.supervisor.cli", "demo", "Run the main job: explore a forest in sim.")
+_mount_optional("services.supervisor.cli", "mission",
+                "Drive and record a mission of services started elsewhere (docker compose).")
 _mount_optional("services.supervisor.cli", "record", "Record every topic into an MCAP file.")
 _mount_optional("services.supervisor.cli", "replay",
                 "Replay an MCAP recording on the bus, or one service offline.")

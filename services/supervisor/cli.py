@@ -1,4 +1,4 @@
-"""CLI of the supervisor: ``flexhil up``, ``demo``, ``record`` and ``replay``."""
+"""CLI of the supervisor: ``flexhil up``, ``demo``, ``mission``, ``record`` and ``replay``."""
 
 from __future__ import annotations
 
@@ -90,6 +90,33 @@ def progress_info(clock: str, stamp_s: float, first_stamp_s: float | None, wall_
     return ", ".join(parts)
 
 
+class LogUI:
+    """Progress of ``flexhil mission`` as log lines (a container's output has no terminal):
+    one line when the onboard state changes and at most one every ``period_s`` otherwise."""
+
+    def __init__(self, sup: Supervisor, period_s: float = 10.0) -> None:
+        self.period_s = period_s
+        self.t0 = time.monotonic()
+        self._next = 0.0
+        self._state = ""
+        self._alive: tuple[str, ...] = ()
+
+    def update(self, sup: Supervisor, rec: Recorder) -> None:
+        now = time.monotonic()
+        alive = tuple(c.name for c in sup.children.values() if c.alive)
+        state = sup.mission.last_state
+        if now < self._next and state == self._state and alive == self._alive:
+            return
+        self._next, self._state, self._alive = now + self.period_s, state, alive
+        info = progress_info(sup.profile.clock, rec.rec.sim_time_s, rec.rec.first_stamp_s,
+                             now - self.t0, sup.mission.coverage, state)
+        waiting = [c.name for c in sup.children.values() if not c.alive]
+        console.print(info + (f"; waiting for {', '.join(waiting)}" if waiting else ""))
+
+    def close(self) -> None:
+        pass
+
+
 class ProgressUI:
     """Progress bar of ``flexhil demo``: coverage, mission time, state, RTF on sim clocks."""
 
@@ -130,26 +157,46 @@ def _router_for(router: str | None, prof_connect: list[str]) -> str:
 
 def _run(profile: str, sets: list[str], router: str | None, run_dir: Path | None,
          speed: float | None, until: str, max_wall_s: float, ui_kind: str, log_level: str,
-         record: bool = True) -> MissionResult:
+         record: bool = True, spawn: bool = True, start_timeout_s: float = 60.0
+         ) -> MissionResult:
     from common.config import load_profile
 
     setup_logging(log_level)
     prof = load_profile(profile, sets=sets)
     out = run_dir_for(prof.name, run_dir).resolve()
     console.print(f"run directory: {out}")
-    if "mapper" in prof.enabled_services():
+    if spawn and "mapper" in prof.enabled_services():
         # Each run maps from scratch into its own directory (snapshots + crash journal).
         sets = [*sets, f"services.mapper.params.data_dir={out / 'mapper'}"]
     extra: dict[str, list[str]] = {}
     if speed is not None and "world" in prof.enabled_services():
         extra["world"] = ["--speed", str(speed)]
-    sup = Supervisor(profile, router_listen=_router_for(router, prof.zenoh.connect),
-                     run_dir=out, sets=sets, extra_args=extra,
-                     record=out / "flight.mcap" if record else None)
+    endpoint = _router_for(router, prof.zenoh.connect) if spawn else (
+        router or (prof.zenoh.connect[0] if prof.zenoh.connect else "tcp/127.0.0.1:7447"))
+    sup = Supervisor(profile, router_listen=endpoint, run_dir=out, sets=sets, extra_args=extra,
+                     record=out / "flight.mcap" if record else None, spawn=spawn,
+                     start_timeout_s=start_timeout_s)
     install_stop_signals(sup.stop)
     interactive = console.is_terminal
-    ui = (StatusTableUI(interactive) if ui_kind == "table" else ProgressUI(True))
+    ui = (StatusTableUI(interactive) if ui_kind == "table" else
+          ProgressUI(True) if ui_kind == "progress" else LogUI(sup))
     return run_mission(sup, out, ui=ui, max_wall_s=max_wall_s, until=until)
+
+
+def _report(res: MissionResult, profile: str, sets: list[str]) -> None:
+    """Write ``report.png`` and print the mission's figures (demo, mission)."""
+    from common.config import load_profile
+    from services.supervisor.report import report_from_run
+
+    png = report_from_run(res.run_dir, load_profile(profile, sets=sets), res.snapshot,
+                          res.summary)
+    s = res.summary
+    console.print(f"[bold]mission {res.outcome}[/]: coverage {s.get('coverage', 0) * 100:.1f} %, "
+                  f"flight {s.get('flight_time_s', 0):.0f} s, path "
+                  f"{s.get('path_length_m', 0):.1f} m, collisions {s.get('collisions', 0)}, "
+                  f"wall {s.get('wall_time_s', 0):.0f} s")
+    console.print(f"run files: {res.run_dir} (report: {png})")
+    _print_recording(s)
 
 
 def _print_recording(summary: dict[str, object]) -> None:
@@ -197,6 +244,43 @@ def up(
         raise typer.Exit(1)
 
 
+def mission(
+    profile: ProfileOpt = "sim",
+    sets: SetOpt = None,
+    connect: Annotated[str | None, typer.Option(
+        "--connect", "-e", help="endpoint of the Zenoh router the services use (default: the "
+        "profile's first connect endpoint)")] = None,
+    run_dir: RunDirOpt = None,
+    until: Annotated[str, typer.Option(
+        "--until", help="'landed': stop when the mission is over; 'forever': until Ctrl-C")]
+        = "landed",
+    max_wall_s: Annotated[float, typer.Option("--max-wall-s", help="wall-time limit")] = 900.0,
+    start_timeout_s: Annotated[float, typer.Option(
+        "--start-timeout-s", help="how long to wait for every service's liveliness token")]
+        = 180.0,
+    no_record: NoRecordOpt = False,
+    log_level: LogLevelOpt = "WARNING",
+) -> None:
+    """Drive a mission of services started elsewhere (docker compose): wait for every enabled
+    service's liveliness, take off, explore, land, record; write the run directory as
+    ``flexhil demo`` does.  Exit 0 when the mission is complete, 1 otherwise."""
+    if until not in ("landed", "forever"):
+        fail("--until must be 'landed' or 'forever'", 2)
+    try:
+        res = _run(profile, sets or [], connect, run_dir, None, until, max_wall_s, "log",
+                   log_level, record=not no_record, spawn=False,
+                   start_timeout_s=start_timeout_s)
+        _report(res, profile, sets or [])
+    except ConfigError as exc:
+        fail(str(exc), 2)
+        return
+    except FlexhilError as exc:
+        fail(str(exc), 1)
+        return
+    if res.outcome != "complete":
+        raise typer.Exit(1)
+
+
 def demo(
     profile: ProfileOpt = "sim",
     sets: SetOpt = None,
@@ -208,8 +292,6 @@ def demo(
     log_level: LogLevelOpt = "WARNING",
 ) -> None:
     """The main job: explore the forest until done and landed; write ./runs/<stamp>-<profile>/."""
-    from services.supervisor.report import report_from_run
-
     try:
         res = _run(profile, sets or [], router, run_dir, speed, "landed", max_wall_s,
                    "progress", log_level, record=not no_record)
@@ -219,17 +301,7 @@ def demo(
     except FlexhilError as exc:
         fail(str(exc), 1)
         return
-    from common.config import load_profile
-
-    png = report_from_run(res.run_dir, load_profile(profile, sets=sets or []), res.snapshot,
-                          res.summary)
-    s = res.summary
-    console.print(f"[bold]mission {res.outcome}[/]: coverage {s.get('coverage', 0) * 100:.1f} %, "
-                  f"flight {s.get('flight_time_s', 0):.0f} s, path "
-                  f"{s.get('path_length_m', 0):.1f} m, collisions {s.get('collisions', 0)}, "
-                  f"wall {s.get('wall_time_s', 0):.0f} s")
-    console.print(f"run files: {res.run_dir} (report: {png})")
-    _print_recording(s)
+    _report(res, profile, sets or [])
     if res.outcome != "complete":
         raise typer.Exit(1)
 

@@ -54,7 +54,8 @@ def run_mission(
     until: str = "landed",
     hold_limit_s: float = 30.0,
 ) -> MissionResult:
-    """Start ``sup``'s services, fly the mission and write ``run_dir``.
+    """Start ``sup``'s services (or, without ``sup.spawn``, wait for them), fly the mission
+    and write ``run_dir``.
 
     ``until``: ``landed`` ends when the vehicle has flown and landed (mission complete or a
     failsafe landing), and also, after commanding a land, on a collision (outcome
@@ -119,7 +120,7 @@ def run_mission(
         coverage, cov_detail = ground_truth_coverage(sup.profile, snap)
         summary = rec.write(
             extra={"outcome": outcome, "profile": sup.profile.name,
-                   "restarts": {c.name: c.restarts for c in sup.children.values()},
+                   "restarts": {c.name: sup.restarts_of(c) for c in sup.children.values()},
                    **cov_detail},
             coverage=coverage,
         )

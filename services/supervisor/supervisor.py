@@ -6,6 +6,11 @@ enabled service of the profile (in the registry's start order) as ``python -m se
 liveliness tokens and traffic, restarts a service that dies (exponential backoff), optionally
 drives the mission (takeoff, then start, once everything is alive), and shuts everything down on
 Ctrl-C, SIGTERM, or when the mission is over.
+
+With ``spawn=False`` (``flexhil mission``) the services run elsewhere (one container each under
+``docker compose``, systemd units, another machine): the supervisor only connects to their router,
+watches their liveliness tokens, drives and records the mission; restarting a dead service is
+then the job of whoever started it (compose's ``restart: on-failure``).
 """
 
 from __future__ import annotations
@@ -87,6 +92,9 @@ class Child:
     alive: bool = False
     last_error: str = ""
     exit_codes: list[int] = field(default_factory=list)
+    #: Times the liveliness token came back after it had gone (a restart by someone else).
+    token_returns: int = 0
+    _seen_gone: bool = False
     _log_pos: int = 0
 
     def running(self) -> bool:
@@ -143,6 +151,11 @@ class Supervisor:
         Record the bus into this MCAP file (``flexhil record`` as a child process, started
         before the services and stopped after them, so it sees every message); None: no
         recording.
+    spawn
+        True: run the router in-process and start the services as child processes.  False:
+        the services and the router run elsewhere; ``router_listen`` is then the endpoint to
+        connect to, and the supervisor watches, drives and records only (a service's restarts
+        are counted from its liveliness token coming back).
     """
 
     def __init__(
@@ -157,6 +170,7 @@ class Supervisor:
         start_timeout_s: float = 60.0,
         env: dict[str, str] | None = None,
         record: Path | None = None,
+        spawn: bool = True,
     ) -> None:
         self.profile: Profile = load_profile(profile, sets=sets)
         self.profile_arg = profile
@@ -195,6 +209,7 @@ class Supervisor:
         self.record_path = Path(record) if record is not None else None
         self.recorder: Child | None = None
         self.recorder_alive = False
+        self.spawn = spawn
         self.recorder_stats: dict[str, object] | None = None
         #: After shutdown: messages per topic the services (and this bus) published, from
         #: their last log lines (topics of a service that did not say are absent).
@@ -223,21 +238,30 @@ class Supervisor:
         log.info("started %s (pid %d)", child.name, child.proc.pid)
 
     def start(self) -> None:
-        """Open the router and the supervisor's bus, then start every service."""
+        """Open the router and the supervisor's bus, then start every service.
+
+        Without ``spawn``, connect to the router at ``router_listen`` and only register the
+        services to watch.
+        """
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        self._router = Router([self.router_listen])
-        self._router.__enter__()
+        if self.spawn:
+            self._router = Router([self.router_listen])
+            self._router.__enter__()
         self.bus = Bus(ZenohConfig(mode="client", connect=[self.router_listen]),
                        vehicle=self.profile.vehicle, service="supervisor")
         self.bus.open()
+        for name in self.names:
+            # Registered before the liveliness subscription, whose history reports the
+            # tokens of services that are already up.
+            self.children[name] = Child(name, self._argv(name) if self.spawn else [],
+                                        self.run_dir / "logs" / f"{name}.log")
         self.bus.on_liveliness(self._on_liveliness)
         self.bus.subscribe_raw(self._on_traffic)
         if self.record_path is not None:
             self._start_recorder(self.record_path)
-        for name in self.names:
-            child = Child(name, self._argv(name), self.run_dir / "logs" / f"{name}.log")
-            self.children[name] = child
-            self._spawn(child)
+        if self.spawn:
+            for child in self.children.values():
+                self._spawn(child)
 
     def _start_recorder(self, path: Path, timeout_s: float = 30.0) -> None:
         """Start ``flexhil record`` and wait for its token: then it has subscribed."""
@@ -315,7 +339,8 @@ class Supervisor:
                     except ValueError:
                         continue
             if not found:
-                log.info("%s reported no publication counts", child.name)
+                if self.spawn:
+                    log.info("%s reported no publication counts", child.name)
                 unknown.update(REGISTRY.get(child.name).publishes)
         if self.bus is not None:
             total.update(published_counts(self.bus))
@@ -326,8 +351,17 @@ class Supervisor:
             self.recorder_alive = alive
             return
         with self._lock:
-            if service in self.children:
-                self.children[service].alive = alive
+            child = self.children.get(service)
+            if child is None:
+                return
+            if alive and child._seen_gone:
+                child.token_returns += 1
+                child._seen_gone = False
+            elif not alive and child.alive:
+                child._seen_gone = True
+                if not self.spawn and not self.stop.is_set():
+                    log.warning("%s lost its liveliness token", service)
+            child.alive = alive
 
     def _on_traffic(self, topic: str, payload: bytes) -> None:
         now = time.monotonic()
@@ -370,6 +404,8 @@ class Supervisor:
 
     def poll(self) -> None:
         """Reap dead services and restart them when their backoff has passed."""
+        if not self.spawn:
+            return
         now = time.monotonic()
         for child in self.children.values():
             child.scan_log()
@@ -389,6 +425,10 @@ class Supervisor:
                     not self.stop.is_set():
                 child.restarts += 1
                 self._spawn(child)
+
+    def restarts_of(self, child: Child) -> int:
+        """Restarts of a service: by this supervisor, or seen as its token coming back."""
+        return child.restarts if self.spawn else child.token_returns
 
     # ------------------------------------------------------------------ mission
 
@@ -429,8 +469,9 @@ class Supervisor:
             rates = {t: m.rate_hz(now) for t, m in self.rates.items()}
             rows = []
             for c in self.children.values():
-                rows.append(Status(c.name, c.running(), c.alive, c.restarts,
-                                   _rates_of(c.name, rates), c.last_error))
+                rows.append(Status(c.name, c.running() or (not self.spawn and c.alive), c.alive,
+                                   self.restarts_of(c), _rates_of(c.name, rates),
+                                   c.last_error))
         return rows
 
     # ------------------------------------------------------------------ shutdown
@@ -440,7 +481,7 @@ class Supervisor:
         recorder (it records to the end) and close the bus.  The recorder's stats are in
         :attr:`recorder_stats`."""
         self.stop.set()
-        for name in reversed(self.names):
+        for name in reversed(self.names if self.spawn else []):
             child = self.children.get(name)
             if child and child.running():
                 assert child.proc is not None
