@@ -88,12 +88,15 @@ def install_stop_signals(stop: threading.Event) -> None:
     signal.signal(signal.SIGTERM, _handler)
 
 
-def stop_when_gone(bus: Bus, service: str, stop: threading.Event) -> Any:
-    """Set ``stop`` when ``service``'s liveliness token, once seen, goes away.
+def stop_when_gone(bus: Bus, service: str, stop: threading.Event,
+                   grace_s: float = 5.0) -> Any:
+    """Set ``stop`` when ``service``'s liveliness token, once seen, has been gone ``grace_s``.
 
     Tokens of every vehicle count (``flexhil/*/alive/<service>``), so a router, which serves
     all vehicles, can use it too.  A token that was never seen never stops anything: a process
-    started before the one it follows waits for it.
+    started before the one it follows waits for it.  The grace lets the followed process exit
+    first (``docker compose up --exit-code-from mission`` reports the first container to stop)
+    and forgives a token that comes back.
 
     Parameters
     ----------
@@ -103,6 +106,8 @@ def stop_when_gone(bus: Bus, service: str, stop: threading.Event) -> Any:
         Name of the bus user to follow (``supervisor``: ``flexhil mission``/``up``).
     stop
         The event the process's main loop waits on.
+    grace_s
+        How long the token must stay gone, s.
 
     Returns
     -------
@@ -114,6 +119,12 @@ def stop_when_gone(bus: Bus, service: str, stop: threading.Event) -> Any:
     from common import keys
 
     seen: set[str] = set()
+    present: set[str] = set()
+
+    def _gone(key: str) -> None:
+        if key not in present:
+            log.info("%s went away (%s): stopping", service, key)
+            stop.set()
 
     def _on(sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -121,9 +132,12 @@ def stop_when_gone(bus: Bus, service: str, stop: threading.Event) -> Any:
             if not seen:
                 log.info("following %s (%s): stopping when it goes", service, key)
             seen.add(key)
+            present.add(key)
         elif key in seen:
-            log.info("%s went away (%s): stopping", service, key)
-            stop.set()
+            present.discard(key)
+            timer = threading.Timer(grace_s, _gone, args=(key,))
+            timer.daemon = True
+            timer.start()
 
     sub = bus.session.liveliness().declare_subscriber(
         f"{keys.PREFIX}/*/alive/{service}", _on, history=True)

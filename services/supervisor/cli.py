@@ -157,8 +157,16 @@ def _router_for(router: str | None, prof_connect: list[str]) -> str:
 
 def _run(profile: str, sets: list[str], router: str | None, run_dir: Path | None,
          speed: float | None, until: str, max_wall_s: float, ui_kind: str, log_level: str,
-         record: bool = True, spawn: bool = True, start_timeout_s: float = 60.0
-         ) -> MissionResult:
+         record: bool = True) -> MissionResult:
+    sup, out = _supervisor(profile, sets, router, run_dir, speed, log_level, record)
+    interactive = console.is_terminal
+    ui = StatusTableUI(interactive) if ui_kind == "table" else ProgressUI(True)
+    return run_mission(sup, out, ui=ui, max_wall_s=max_wall_s, until=until)
+
+
+def _supervisor(profile: str, sets: list[str], router: str | None, run_dir: Path | None,
+                speed: float | None, log_level: str, record: bool = True, spawn: bool = True,
+                start_timeout_s: float = 60.0) -> tuple[Supervisor, Path]:
     from common.config import load_profile
 
     setup_logging(log_level)
@@ -177,10 +185,7 @@ def _run(profile: str, sets: list[str], router: str | None, run_dir: Path | None
                      record=out / "flight.mcap" if record else None, spawn=spawn,
                      start_timeout_s=start_timeout_s)
     install_stop_signals(sup.stop)
-    interactive = console.is_terminal
-    ui = (StatusTableUI(interactive) if ui_kind == "table" else
-          ProgressUI(True) if ui_kind == "progress" else LogUI(sup))
-    return run_mission(sup, out, ui=ui, max_wall_s=max_wall_s, until=until)
+    return sup, out
 
 
 def _report(res: MissionResult, profile: str, sets: list[str]) -> None:
@@ -266,17 +271,29 @@ def mission(
     ``flexhil demo`` does.  Exit 0 when the mission is complete, 1 otherwise."""
     if until not in ("landed", "forever"):
         fail("--until must be 'landed' or 'forever'", 2)
+    sup: Supervisor | None = None
     try:
-        res = _run(profile, sets or [], connect, run_dir, None, until, max_wall_s, "log",
-                   log_level, record=not no_record, spawn=False,
-                   start_timeout_s=start_timeout_s)
+        sup, out = _supervisor(profile, sets or [], connect, run_dir, None, log_level,
+                               record=not no_record, spawn=False,
+                               start_timeout_s=start_timeout_s)
+        res = run_mission(sup, out, ui=LogUI(sup), max_wall_s=max_wall_s, until=until)
         _report(res, profile, sets or [])
     except ConfigError as exc:
         fail(str(exc), 2)
         return
+    except PermissionError as exc:
+        import os
+
+        fail(f"cannot write the run directory ({exc}) as uid {os.getuid()}: make it writable "
+             "(in compose: chown that uid runs/, or set FLEXHIL_UID and FLEXHIL_GID)", 1)
+        return
     except FlexhilError as exc:
         fail(str(exc), 1)
         return
+    finally:
+        if sup is not None:
+            # Last: the services following this token (compose) stop once the run is written.
+            sup.close()
     if res.outcome != "complete":
         raise typer.Exit(1)
 

@@ -243,13 +243,15 @@ class Supervisor:
         Without ``spawn``, connect to the router at ``router_listen`` and only register the
         services to watch.
         """
-        self.run_dir.mkdir(parents=True, exist_ok=True)
         if self.spawn:
             self._router = Router([self.router_listen])
             self._router.__enter__()
         self.bus = Bus(ZenohConfig(mode="client", connect=[self.router_listen]),
                        vehicle=self.profile.vehicle, service="supervisor")
         self.bus.open()
+        # After the bus: services that follow this token (FLEXHIL_EXIT_WITH) also stop when
+        # the run directory cannot be made.
+        self.run_dir.mkdir(parents=True, exist_ok=True)
         for name in self.names:
             # Registered before the liveliness subscription, whose history reports the
             # tokens of services that are already up.
@@ -504,10 +506,20 @@ class Supervisor:
                 child.proc.wait(timeout=5)
         self.recorder_stats = self.stop_recorder()
         self.published = self._published_counts()
+        if self.spawn:
+            self.close()
+        # Without spawn the bus stays open until close(): its liveliness token is what the
+        # services of a compose run follow (FLEXHIL_EXIT_WITH), and they should stop only once
+        # the run directory is written.
+
+    def close(self) -> None:
+        """Close the bus (its liveliness token goes) and the in-process router; idempotent."""
         if self.bus is not None:
             self.bus.close()
+            self.bus = None
         if self._router is not None:
             self._router.__exit__(None, None, None)
+            self._router = None
 
 
 def _rates_of(service: str, rates: dict[str, float]) -> dict[str, float]:
