@@ -4,12 +4,18 @@
 Creates ``.venv`` next to this file on first use and installs flexhil with its ground, slam and dev
 extras (re-installing when ``pyproject.toml`` changes), then runs ``flexhil demo`` or the test
 suite inside it.  Needs only Python >= 3.11 with pip and venv.
+
+``test`` first runs ``.ci/install-system-deps.sh``, as CI does: as root (or with passwordless
+sudo) on Debian/Ubuntu it installs what some tests need beyond Python (sshd, iproute2, the Docker
+engine, the compose client, mmdebstrap) and starts dockerd; otherwise it says what is missing and
+those tests skip, each naming that script.
 """
 
 from __future__ import annotations
 
 import hashlib
 import os
+import shutil
 import subprocess
 import sys
 import venv
@@ -35,6 +41,18 @@ def _ensure_env() -> None:
     STAMP.write_text(want)
 
 
+def _system_deps() -> None:
+    """Run .ci/install-system-deps.sh (idempotent; it never fails the test run)."""
+    script = ROOT / ".ci" / "install-system-deps.sh"
+    bash = shutil.which("bash")
+    if not script.is_file() or bash is None:
+        return
+    rc = subprocess.call([bash, str(script)], cwd=ROOT)
+    if rc != 0:
+        print(f"dev.py: {script.name} exited with {rc}; the tests needing system packages "
+              f"skip (run: sudo bash {script.relative_to(ROOT)})", flush=True)
+
+
 def main(argv: list[str]) -> int:
     if not argv or argv[0] not in ("demo", "test", "flexhil", "install"):
         print(__doc__)
@@ -49,6 +67,7 @@ def main(argv: list[str]) -> int:
         return subprocess.call([str(BIN / "flexhil"), "demo", *rest], cwd=ROOT, env=env)
     if cmd == "flexhil":
         return subprocess.call([str(BIN / "flexhil"), *rest], cwd=ROOT, env=env)
+    _system_deps()
     return subprocess.call([str(BIN / "python"), "-m", "pytest", *rest], cwd=ROOT, env=env)
 
 

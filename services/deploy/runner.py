@@ -7,6 +7,7 @@ deadline, failing with a :class:`~common.errors.DeployError` that names the step
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
 import platform
@@ -137,8 +138,14 @@ def build_options(
         want_arch = target_arch or arch
         native = (want_tag, want_arch) == (tag, arch)
         tag, arch = want_tag, want_arch
+    # The lock pins CPython 3.11's resolution (the onboard image's); other interpreters get
+    # pyproject's ranges.
+    lock_path = repo / "deploy" / "requirements-onboard.lock"
+    lock = str(lock_path) if tag == "cp311" and lock_path.is_file() else None
     opts = DeployOptions(
         target=parse_target(target_spec, port=port, identity=identity, options=ssh_options),
+        lock=lock,
+        lock_digest=hashlib.sha256(lock_path.read_bytes()).hexdigest() if lock else "",
         profile_file=str(profile_path),
         ground_router=router,
         repo=str(repo),

@@ -117,6 +117,8 @@ def test_wheelhouse_key_depends_on_deps_and_target() -> None:
     assert a.wheelhouse != _opts(arch="aarch64").wheelhouse
     assert a.wheelhouse != _opts(python_tag="cp312").wheelhouse
     assert a.wheelhouse != _opts(base_deps=("numpy",)).wheelhouse
+    assert a.wheelhouse != _opts(lock="/src/flexhil/deploy/requirements-onboard.lock",
+                                 lock_digest="ab12").wheelhouse
     assert a.wheelhouse.startswith("/tmp/cache/wheelhouse-cp311-x86_64-")
 
 
@@ -213,6 +215,17 @@ def test_plan_cross_target_downloads_binary_wheels() -> None:
     assert {"manylinux_2_28_aarch64", "manylinux2014_aarch64"} <= set(wh.argv)
     pre = next(s for s in steps if s.name == "preflight")
     assert "cp312-aarch64" in pre.argv[-1]
+
+
+def test_plan_with_the_lock_installs_its_hashed_pins() -> None:
+    lock = str(REPO / "deploy" / "requirements-onboard.lock")
+    for native in (True, False):
+        o = _opts(lock=lock, lock_digest="x", native=native)
+        wh = next(s for s in plan_deploy(o, UNIT, LAUNCHER, ZENOH_CLIENT, INSTALLER, "")
+                  if s.name == "wheelhouse")
+        assert wh.argv[wh.argv.index("-r") + 1] == lock
+        assert "--require-hashes" in wh.argv and "--no-deps" in wh.argv
+        assert not set(o.base_deps) & set(wh.argv)
 
 
 def test_preflight_snippet_checks_the_interpreter() -> None:

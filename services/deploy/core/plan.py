@@ -152,6 +152,11 @@ class DeployOptions:
     command_timeout_s: int = 900
     build_timeout_s: int = 1800
     extra_args: tuple[str, ...] = field(default_factory=tuple)
+    #: Lock file pinning the base dependencies with hashes (deploy/requirements-onboard.lock,
+    #: for CPython 3.11); when given, the wheelhouse is exactly its files, each hash-checked.
+    lock: str | None = None
+    #: Digest of the lock's content (part of the wheelhouse's cache key).
+    lock_digest: str = ""
 
     def __post_init__(self) -> None:
         parse_endpoint(self.ground_router)
@@ -174,7 +179,8 @@ class DeployOptions:
     def wheelhouse(self) -> str:
         """Cache directory of the wheelhouse for these deps and this target interpreter."""
         digest = hashlib.sha256(
-            "\n".join([*sorted(self.base_deps), self.python_tag, self.arch]).encode()
+            "\n".join([*sorted(self.base_deps), self.python_tag, self.arch, self.lock_digest])
+            .encode()
         ).hexdigest()[:12]
         return f"{self.cache}/wheelhouse-{self.python_tag}-{self.arch}-{digest}"
 
@@ -411,9 +417,13 @@ def plan_deploy(
             timeout_s=opts.build_timeout_s,
         ),
     ]
+    # The locked files (same pins and hashes as the onboard image), else the ranges of
+    # pyproject.toml.
+    deps: tuple[str, ...] = (("--no-deps", "--require-hashes", "-r", opts.lock) if opts.lock
+                             else opts.base_deps)
     if opts.native:
         wh_argv: tuple[str, ...] = (
-            py, "-m", "pip", "wheel", "--quiet", "--wheel-dir", wh, *opts.base_deps,
+            py, "-m", "pip", "wheel", "--quiet", "--wheel-dir", wh, *deps,
         )
     else:
         version = f"{opts.python_tag[2]}.{opts.python_tag[3:]}"
@@ -423,7 +433,7 @@ def plan_deploy(
             # pip does not widen a manylinux tag to older ones: list what boards commonly take.
             *(x for tag in ("manylinux_2_28", "manylinux_2_17", "manylinux2014", "linux")
               for x in ("--platform", f"{tag}_{opts.arch}")),
-            "--dest", wh, *opts.base_deps,
+            "--dest", wh, *deps,
         )  # fmt: skip
     steps.append(
         Step(
