@@ -45,6 +45,12 @@ x-flexhil: &flexhil
     FLEXHIL_PROFILE_DIR: /etc/flexhil/profiles
   volumes:
     - ${FLEXHIL_PROFILE_DIR:-./common/data/profiles}:/etc/flexhil/profiles:ro
+  # What a service writes under runs/ (the mapper's snapshots and journal) starts empty with
+  # every `up`: compose restarts the same containers, and a mapper resuming the previous run's
+  # map would end the next exploration at once.  (A mapper restarted mid-run also starts empty,
+  # where `flexhil up` keeps its journal: see the README.)
+  tmpfs:
+    - /app/runs:uid=1000,gid=1000
   depends_on:
     zenoh-router:
       condition: service_healthy
@@ -181,6 +187,7 @@ services:
     volumes:
       - ${FLEXHIL_RUNS_DIR:-./runs}:/app/runs
       - ${FLEXHIL_PROFILE_DIR:-./common/data/profiles}:/etc/flexhil/profiles:ro
+    tmpfs: []
     healthcheck:
       <<: *health
       test: ["CMD", "python", "-m", "common.health", "--connect", "tcp/zenoh-router:7447",

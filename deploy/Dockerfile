@@ -84,7 +84,6 @@ from services.vehicle.core.control import warm_up; warm_up()" \
  && chmod -R a+rwX /var/cache/flexhil
 USER flexhil
 RUN flexhil --help >/dev/null && flexhil config show --profile sim >/dev/null
-VOLUME ["/app/runs"]
 EXPOSE 7447
 ENTRYPOINT ["flexhil"]
 CMD ["--help"]

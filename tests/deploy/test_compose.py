@@ -156,6 +156,9 @@ def test_service_containers_share_runs_router_and_network_rules() -> None:
         # Only the mission writes runs; every container reads the same profiles.
         runs = [v for v in svc["volumes"] if str(v).endswith(":/app/runs")]
         assert len(runs) == (1 if name == MISSION else 0), name
+        # The services' own runs/ (the mapper's journal) starts empty with every `up`.
+        tmpfs = [str(t).split(":")[0] for t in svc.get("tmpfs") or []]
+        assert tmpfs == ([] if name == MISSION else ["/app/runs"]), name
         for vol in svc["volumes"]:
             src = re.sub(r"\$\{\w+:-([^}]*)\}", r"\1", str(vol).split(":/")[0])
             if src != "./runs":

@@ -142,12 +142,16 @@ def _assert_all_stopped(project: Project) -> dict[str, tuple[str, int]]:
     return states
 
 
-def test_plain_compose_up_flies_the_sim_mission(project: Project) -> None:
-    """``docker compose up`` as a user types it (.env picks sim): mission, files, all stopped."""
+def _sim_run(project: Project) -> dict:
+    """One plain ``docker compose up``; its run directory checked, its summary."""
+    runs = Path(project.env["FLEXHIL_RUNS_DIR"])
+    before = set(runs.iterdir())
     r = project("up", "--no-color", timeout_s=1200)
     logs = r.stdout[-6000:] + r.stderr[-3000:]
     assert r.returncode == 0, logs
-    run = _run_dir(Path(project.env["FLEXHIL_RUNS_DIR"]), "sim")
+    new = sorted(set(runs.glob("*-sim")) - before)
+    assert len(new) == 1, f"expected one new run directory in {runs}, found {new}"
+    run = new[0]
     missing = [f for f in RUN_FILES if not (run / f).is_file()]
     assert not missing, (missing, sorted(p.name for p in run.iterdir()), logs)
     summary = json.loads((run / "summary.json").read_text())
@@ -160,6 +164,17 @@ def test_plain_compose_up_flies_the_sim_mission(project: Project) -> None:
     states = _assert_all_stopped(project)
     assert set(states) == {"zenoh-router", "world", "mapper", "explorer", "global_planner",
                            "local_planner", "onboard", "mission"}, states
+    return summary
+
+
+def test_plain_compose_up_flies_the_sim_mission(project: Project) -> None:
+    """``docker compose up`` as a user types it (.env picks sim): mission, files, all stopped;
+    and again, in the same (restarted) containers, from an empty map."""
+    first = _sim_run(project)
+    second = _sim_run(project)
+    # A mapper resuming the first run's map would end the exploration at once.
+    assert second["path_length_m"] > 0.5 * first["path_length_m"], (first, second)
+    assert second["states"].count("FLIGHT") >= 1, second
 
 
 def test_compose_hil_profile_flies_the_lab_stand_in(project: Project, tmp_path: Path) -> None:
