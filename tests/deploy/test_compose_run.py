@@ -128,6 +128,26 @@ def project(images: dict[str, int], tmp_path: Path) -> Iterator[Project]:
         proj("down", "--volumes", "--remove-orphans", "--timeout", "20", timeout_s=180)
 
 
+def _map_scans(run: Path) -> int:
+    """Scans in the run's saved map (its recorded ``event/map_saved``)."""
+    from services.supervisor.flight import FlightReader
+
+    reader = FlightReader(run / "flight.mcap")
+    saved = [r.message() for r in reader.records() if r.topic == "event/map_saved"]
+    assert len(saved) == 1, saved
+    return int(saved[0].data["scans_inserted"])
+
+
+def _world_published(project: Project) -> dict[str, int]:
+    """What the world container published in its last run (its ``published=`` log line)."""
+    from common.runtime import PUBLISHED_TAG
+
+    r = project("logs", "--no-color", "world")
+    lines = [ln for ln in r.stdout.splitlines() if "world down;" in ln and PUBLISHED_TAG in ln]
+    assert lines, r.stdout[-3000:]
+    return json.loads(lines[-1].split(PUBLISHED_TAG, 1)[1])
+
+
 def _run_dir(runs: Path, profile: str) -> Path:
     found = sorted(runs.glob(f"*-{profile}"))
     assert len(found) == 1, f"expected one run directory in {runs}, found {found}"
@@ -161,6 +181,12 @@ def _sim_run(project: Project) -> dict:
     assert summary["collisions"] == 0, summary
     # Written by the mission container's user, not root.
     assert (run / "summary.json").stat().st_uid != 0 or os.geteuid() != 0
+    # The map is this run's: it holds no more scans than the world published in this run (a
+    # mapper resuming an earlier run's snapshot holds that run's too).  Not the recorded count:
+    # the recorder may drop a few scans on a loaded machine, the mapper's link not.
+    inserted = _map_scans(run)
+    published = _world_published(project)["scan"]
+    assert 0 < inserted <= published, (inserted, published)
     states = _assert_all_stopped(project)
     assert set(states) == {"zenoh-router", "world", "mapper", "explorer", "global_planner",
                            "local_planner", "onboard", "mission"}, states
@@ -170,11 +196,9 @@ def _sim_run(project: Project) -> dict:
 def test_plain_compose_up_flies_the_sim_mission(project: Project) -> None:
     """``docker compose up`` as a user types it (.env picks sim): mission, files, all stopped;
     and again, in the same (restarted) containers, from an empty map."""
-    first = _sim_run(project)
-    second = _sim_run(project)
-    # A mapper resuming the first run's map would end the exploration at once.
-    assert second["path_length_m"] > 0.5 * first["path_length_m"], (first, second)
-    assert second["states"].count("FLIGHT") >= 1, second
+    _sim_run(project)
+    # compose starts the same containers again; the mapper must not resume the first map.
+    _sim_run(project)
 
 
 def test_compose_hil_profile_flies_the_lab_stand_in(project: Project, tmp_path: Path) -> None:
