@@ -143,10 +143,16 @@ build() {  # target tag
     exit 1
   fi
 }
+old_ids=$(docker image inspect -f '{{.Id}}' flexhil:latest flexhil-onboard:latest 2>/dev/null || true)
 build ground flexhil:latest
 if [[ $onboard == 1 ]]; then
   build onboard flexhil-onboard:latest
 fi
+# The images these replace (their 1 GB venv layer each) go; the stages' layer cache stays.
+new_ids=$(docker image inspect -f '{{.Id}}' flexhil:latest flexhil-onboard:latest 2>/dev/null || true)
+for id in $old_ids; do
+  grep -qx "$id" <<<"$new_ids" || docker rmi "$id" >/dev/null 2>&1 || true
+done
 for img in flexhil:latest $([[ $onboard == 1 ]] && echo flexhil-onboard:latest); do
   size=$(docker image inspect -f '{{.Size}}' "$img")
   step "$img: $(( size / 1000000 )) MB"
