@@ -267,8 +267,8 @@ def _crypto() -> Any:
         from cryptography.hazmat.primitives.asymmetric import ec
         from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
     except ImportError as exc:  # pragma: no cover - a dependency
-        raise SecurityError("the 'cryptography' package is needed to create certificates "
-                            "(pip install cryptography)") from exc
+        raise SecurityError("the 'cryptography' package is needed to create certificates, "
+                            "on the ground station (pip install 'flexhil[ground]')") from exc
     return x509, hashes, serialization, ec, ExtendedKeyUsageOID, NameOID
 
 
