@@ -152,7 +152,9 @@ class MotiveLayoutServer:
 @pytest.mark.parametrize("version", [(3, 0), (3, 1), (4, 0), (4, 1)], ids=str)
 def test_cli_publishes_every_tracked_frame(version: tuple[int, int], advertised: str) -> None:
     ep = f"tcp/127.0.0.1:{_port(socket.SOCK_STREAM)}"
-    env = {"PYTHONPATH": str(REPO), "PYTHONUNBUFFERED": "1", "PATH": "/usr/bin:/bin"}
+    # A plain loopback peer: the hil profile's mTLS default is for tests/common/test_security.py.
+    env = {"PYTHONPATH": str(REPO), "PYTHONUNBUFFERED": "1", "PATH": "/usr/bin:/bin",
+           "FLEXHIL_SECURITY__MODE": "off"}
     with MotiveLayoutServer(version, advertised == "multicast") as server:
         proc = subprocess.Popen(
             [sys.executable, "-m", "services.cli", "mocap", "--profile", "hil", "--mode", "peer",

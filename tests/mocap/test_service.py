@@ -112,7 +112,9 @@ def test_cli_labsim_and_mocap_with_hil_profile() -> None:
     ep_lab, ep_mocap = (f"tcp/127.0.0.1:{_port('tcp')}" for _ in range(2))
     env_cmd = [sys.executable, "-m", "services.cli"]
     common = ["--profile", "hil", "--mode", "peer", "--set", "zenoh.connect=[]"]
-    env = {"PYTHONPATH": str(REPO), "PYTHONUNBUFFERED": "1", "PATH": "/usr/bin:/bin"}
+    # A plain loopback peer: the hil profile's mTLS default is for tests/common/test_security.py.
+    env = {"PYTHONPATH": str(REPO), "PYTHONUNBUFFERED": "1", "PATH": "/usr/bin:/bin",
+           "FLEXHIL_SECURITY__MODE": "off"}
     lab = subprocess.Popen(
         [*env_cmd, "labsim", *common, "--listen", ep_lab, "--no-vehicle", "--unicast",
          "--command-port", str(cmd_port), "--data-port", "0", "--rate", "120",
