@@ -11,11 +11,11 @@ evo, the metrics the field reports:
 - RPE per metre travelled, translation part, as a drift percentage (mean error over 1 m
   segments, x 100).
 
-With the run's ``flight.mcap`` it also scores the map: the recorded ``scan`` sweeps (posed by
-truth) go through the mapper's offline replay with the run's parameters (the window of sweeps
-the live map held), and ``map_agreement`` is the fraction of the truth map's occupied cells that lie
-within one voxel (26-neighbourhood) of an occupied cell of the map built from the estimate
-(the run's live ``map.bt``).
+With the run's ``flight.mcap`` it also scores the map: the sweeps the live map was built from
+(``scan/deskewed``) are posed by truth instead of the estimate and go through the mapper's
+offline replay with the run's parameters, and ``map_agreement`` is the fraction of that truth
+map's occupied cells that lie within one voxel (26-neighbourhood) of an occupied cell of the
+map built from the estimate (the run's live ``map.bt``).
 
 Outputs: ``evaluation.json``, ``evaluation.png`` (error over time, both paths from above) and
 the metrics merged into ``summary.json``.
@@ -201,13 +201,93 @@ def map_agreement(truth_occupied: npt.ArrayLike, est_occupied: npt.ArrayLike,
     return float(near.mean())
 
 
-def truth_map(flight_path: Path, out_dir: Path) -> tuple[Any, dict[str, Any]]:
-    """A map of the recorded ``scan`` sweeps (posed by truth), with the run's mapper params.
+class _Reposed:
+    """A recorded ``scan/deskewed`` sweep handed to the mapper's replay as a ``scan``, with its
+    sensor pose moved from the estimate to the truth at the same stamp."""
 
-    The mapper's own offline replay (its spec's ``replay``, as ``flexhil replay --only
-    mapper``) inserts the window of sweeps the live map held: from the mapper's subscription
-    to the saved snapshot, as many as it inserted (of ``scan/deskewed``: one per sweep SLAM
-    registered).
+    topic = "scan"
+
+    def __init__(self, rec: Any, scan: Any) -> None:
+        self.log_time_s = rec.log_time_s
+        self._scan = scan
+
+    def message(self) -> Any:
+        return self._scan
+
+
+def _matrix(p: npt.ArrayLike, q: npt.ArrayLike) -> np.ndarray:
+    from common.geometry import quat_to_matrix
+
+    T = np.eye(4)
+    T[:3, :3] = quat_to_matrix(q)
+    T[:3, 3] = np.asarray(p, dtype=np.float64)
+    return T
+
+
+def _truth_at(gt: np.ndarray, stamp_s: float) -> np.ndarray | None:
+    """Truth body pose (4, 4) at ``stamp_s`` from TUM rows: position interpolated, the nearest
+    sample's attitude (truth comes at >= 50 Hz); ``None`` outside the recorded span."""
+    if stamp_s < gt[0, 0] - MAX_ASSOCIATION_DIFF_S or stamp_s > gt[-1, 0] + \
+            MAX_ASSOCIATION_DIFF_S:
+        return None
+    k = int(np.clip(np.searchsorted(gt[:, 0], stamp_s), 1, len(gt) - 1))
+    near = k if abs(gt[k, 0] - stamp_s) < abs(gt[k - 1, 0] - stamp_s) else k - 1
+    if abs(gt[near, 0] - stamp_s) > MAX_ASSOCIATION_DIFF_S:
+        return None
+    pos = [np.interp(stamp_s, gt[:, 0], gt[:, c]) for c in (1, 2, 3)]
+    return _matrix(pos, gt[near, 4:8])
+
+
+class _TruthPosedRecords:
+    """The recording as the mapper's replay reads it, with SLAM's sweeps posed by truth."""
+
+    def __init__(self, flight_path: Path, est: np.ndarray, gt: np.ndarray) -> None:
+        self.flight_path = flight_path
+        self.est, self.gt = est, gt
+        self.unmatched = 0
+
+    def __iter__(self) -> Any:
+        from common.geometry import matrix_to_quat
+        from common.messages import Transform
+        from services.supervisor.flight import FlightReader
+
+        unmatched = 0
+        for rec in FlightReader(self.flight_path).records():
+            if rec.topic == "scan":
+                continue  # the simulator's own sweeps: not what the live map was built from
+            if rec.topic != "scan/deskewed":
+                yield rec  # map/update and event/map_saved set the replay's window
+                continue
+            try:
+                scan = rec.message()
+            except FlexhilError as exc:
+                log.warning("truth map: skipped a recorded sweep: %s", exc)
+                continue
+            k = int(np.argmin(np.abs(self.est[:, 0] - scan.stamp))) if len(self.est) else -1
+            T_gt = _truth_at(self.gt, scan.stamp)
+            if k < 0 or abs(self.est[k, 0] - scan.stamp) > 1e-3 or T_gt is None \
+                    or scan.sensor_pose is None:
+                unmatched += 1
+                yield _Reposed(rec, scan)  # counted as inserted all the same, as live
+                continue
+            # sensor_true = T_gt(t) T_est(t)^-1 sensor_est: the same LIDAR mount, true body.
+            T_est = _matrix(self.est[k, 1:4], self.est[k, 4:8])
+            T_s = _matrix(scan.sensor_pose.position, scan.sensor_pose.orientation)
+            T = T_gt @ np.linalg.inv(T_est) @ T_s
+            pose = Transform(position=tuple(float(v) for v in T[:3, 3]),
+                             orientation=tuple(float(v) for v in matrix_to_quat(T[:3, :3])))
+            yield _Reposed(rec, scan.model_copy(update={"sensor_pose": pose}))
+        self.unmatched = unmatched
+
+
+def truth_map(flight_path: Path, run_dir: Path, out_dir: Path) -> tuple[Any, dict[str, Any]]:
+    """The map the live mapper would have built had SLAM been exact.
+
+    The very sweeps the live map holds (``scan/deskewed``: SLAM's de-skewed points, with the
+    same range filtering) are re-posed by truth (the estimate's error taken out of each sweep's
+    sensor pose) and inserted by the mapper's own offline replay (its spec's ``replay``, with
+    the run's recorded parameters and the live map's window of sweeps).  What differs from
+    ``map.bt`` is then the estimate's doing, not the input's.
 
     Returns
     -------
@@ -215,12 +295,22 @@ def truth_map(flight_path: Path, out_dir: Path) -> tuple[Any, dict[str, Any]]:
         The map and the replay's counts.
     """
     from services.occupancy import OccupancyMap
+    from services.registry import REGISTRY
     from services.supervisor.flight import FlightReader
-    from services.supervisor.replay import replay_offline
 
-    res = replay_offline(FlightReader(flight_path), "mapper", out_dir)
+    est = np.loadtxt(run_dir / "trajectory_est.tum", ndmin=2)
+    gt = np.loadtxt(run_dir / "trajectory_gt.tum", ndmin=2)
+    reader = FlightReader(flight_path)
+    spec = REGISTRY.get("mapper")
+    recorded = reader.info.profile.get("services", {}).get("mapper")
+    if recorded is None or spec.params is None:
+        raise EvaluationError(f"{flight_path}: no recorded mapper parameters")
+    params = spec.params.model_validate(recorded.get("params", {}))
+    records = _TruthPosedRecords(flight_path, est, gt)
+    res = spec.load_replay()(records, params, out_dir)
     counts = {"truth_scans_inserted": res.get("scans_inserted"),
-              "truth_scans_recorded": res.get("scans_recorded")}
+              "truth_scans_recorded": res.get("scans_recorded"),
+              "truth_scans_unmatched": records.unmatched}
     return OccupancyMap.read_bt(res["map_bt"]), counts
 
 
@@ -297,7 +387,7 @@ def evaluate_run(run_dir: Path, with_map: bool = True) -> dict[str, Any]:
 
         est_map = OccupancyMap.read_bt(bt)
         with tempfile.TemporaryDirectory() as tmp:
-            tmap, counts = truth_map(flight, Path(tmp))
+            tmap, counts = truth_map(flight, run_dir, Path(tmp))
         m.update(counts)
         agreement = map_agreement(tmap.occupied_centers(), est_map.occupied_centers(),
                                   est_map.resolution)

@@ -114,3 +114,15 @@ def test_evaluate_run_writes_files_and_updates_the_summary(tmp_path: Path) -> No
     assert "map_agreement" in summary and m["map_agreement_note"]
     assert (tmp_path / "evaluation.png").stat().st_size > 10_000
     assert json.loads((tmp_path / "evaluation.json").read_text())["matched_poses"] == len(t[::2])
+
+
+def test_truth_pose_lookup_interpolates_and_refuses_outside_the_span() -> None:
+    from services.supervisor.accuracy import _truth_at
+
+    t = np.arange(0.0, 1.0, 0.01)
+    gt = np.c_[t, 2 * t, np.zeros_like(t), np.ones_like(t), np.zeros((len(t), 3)),
+               np.ones_like(t)]
+    T = _truth_at(gt, 0.505)
+    assert T is not None and T[0, 3] == pytest.approx(1.01) and T[2, 3] == 1.0
+    assert np.allclose(T[:3, :3], np.eye(3))
+    assert _truth_at(gt, 5.0) is None and _truth_at(gt, -1.0) is None
