@@ -81,11 +81,18 @@ class Motion:
 
     def __init__(self, scene: Any, rough: bool, laps: int) -> None:
         self.rough = rough
-        a = 4.0 if rough else 2.1  # ~11 m a lap for the default, as the issue's reference
-        lap = _lemniscate(a)
+        # ~11 m a lap for the default, as the issue's reference; the rough forest's bushes
+        # leave room for a smaller figure-eight only.
+        for a in ((4.0, 3.5, 3.0, 2.5) if rough else (2.1,)):
+            lap = _lemniscate(a)
+            centre = self._clear_centre(scene, lap)
+            if centre is not None:
+                break
+        if centre is None:
+            raise RuntimeError(f"no clear centre for the bench trajectory in {scene.name}")
+        self.centre = centre
         seg = np.linalg.norm(np.diff(lap, axis=0), axis=1)
         self.lap_m = float(seg.sum())
-        self.centre = self._clear_centre(scene, lap)
         self.scene = scene
         s = np.r_[0.0, np.cumsum(seg)]
         self._s = np.concatenate([s + k * self.lap_m for k in range(laps)])
@@ -117,7 +124,7 @@ class Motion:
             return 1.0 * ramp + 1e-3
         return (1.5 - 0.5 * np.cos(2 * math.pi * np.asarray(t) / 8.0)) * ramp + 1e-3
 
-    def _clear_centre(self, scene: Any, lap: np.ndarray) -> np.ndarray:
+    def _clear_centre(self, scene: Any, lap: np.ndarray) -> np.ndarray | None:
         """A centre near the scene's start where the whole lap keeps >= 0.8 m clearance."""
         start = np.asarray(scene.start, float)[:2]
         rng = np.random.default_rng(0)
@@ -132,7 +139,7 @@ class Motion:
                     break
             if ok:
                 return c
-        raise RuntimeError(f"no clear centre for the bench trajectory in {scene.name}")
+        return None
 
     def _position_raw(self, t: np.ndarray) -> np.ndarray:
         arc = np.interp(t, self._t, self._arc)
@@ -261,7 +268,7 @@ def _ours(d: Path, q: Any) -> None:
         health[est.health.value] = health.get(est.health.value, 0) + 1
         rows.append([st, *est.position, *est.orientation])
     q.put({"rows": rows, "ms": ms, "health": health,
-           "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0})
+           "rss_mb": _peak_rss_mb()})
 
 
 def _kiss(d: Path, tuned: bool, q: Any) -> None:
@@ -295,10 +302,22 @@ def _kiss(d: Path, tuned: bool, q: Any) -> None:
         T = T0 @ icp.last_pose
         rows.append([st, *T[:3, 3], *Rotation.from_matrix(T[:3, :3]).as_quat()])
     q.put({"rows": rows, "ms": ms,
-           "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+           "rss_mb": _peak_rss_mb(),
            "config": {"max_range": cfg.data.max_range, "voxel_size": cfg.mapping.voxel_size,
                       "deskew": cfg.data.deskew,
                       "max_points_per_voxel": cfg.mapping.max_points_per_voxel}})
+
+
+def _peak_rss_mb() -> float:
+    """This process's peak RSS, MB: VmHWM, which starts afresh at exec (``ru_maxrss`` keeps the
+    forking parent's peak across exec, so a spawned child would report the recorder's)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def _run(target: Any, *args: Any, timeout_s: float = 3600.0) -> dict[str, Any]:
