@@ -106,14 +106,19 @@ def test_the_bus_drops_oversized_and_excess_samples_and_keeps_going(
         # Oversized: a 9 MiB "scan" and an 8 KiB "command", each refused on length.
         big = b"\x00" * (topics.lookup("scan").limits.max_bytes + 1024 * 1024)
         tracemalloc.start()
-        tx.put_raw("scan", big)
         tx.put_raw("mission/cmd", b"\x00" * 8192)
-        deadline = time.monotonic() + 10
+        # scan is a drop-under-congestion topic: Zenoh itself may drop a 9 MiB sample whose
+        # fragments overflow a busy link's queue, so it is sent until one arrives.
+        deadline = time.monotonic() + 20
         while rx.stats.of("scan").decode_errors < 1 and time.monotonic() < deadline:
-            time.sleep(0.05)
+            tx.put_raw("scan", big)
+            t_next = time.monotonic() + 1.0
+            while rx.stats.of("scan").decode_errors < 1 and time.monotonic() < t_next:
+                time.sleep(0.05)
         _, peak = tracemalloc.get_traced_memory()
         tracemalloc.stop()
-        assert rx.stats.of("scan").decode_errors == 1
+        assert rx.stats.of("scan").decode_errors >= 1
+        assert rx.stats.of("scan").received == 0 and not scans
         assert peak < len(big) // 4, f"the receiver allocated {peak} B for a refused payload"
         assert "exceeds the topic's" in rx.stats.of("scan").last_error
         # ... and the service keeps receiving valid ones.

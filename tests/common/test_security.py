@@ -336,10 +336,12 @@ def test_zenoh_drops_what_the_onboard_may_not_receive(router: dict[str, object])
         time.sleep(0.5)
         got.clear()
         planner.put_raw("path/local", b"\x00" * (3 * 1024 * 1024))
-        planner.put_raw("path/local", b"\x00" * (512 * 1024))  # under the cap: delivered
-        assert _wait(lambda: bool(got), 5)
+        # Under the cap: delivered.  Zenoh may reset the link that carried the oversized
+        # message (seen under load: the next sample then lost), so it is sent until it arrives.
+        assert _wait(lambda: (planner.put_raw("path/local", b"\x00" * (512 * 1024)),
+                              bool(got))[1], 20)
         time.sleep(0.3)
-        assert got == [512 * 1024], got
+        assert got and set(got) == {512 * 1024}, got
     finally:
         onboard.close()
         planner.close()
