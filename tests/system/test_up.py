@@ -112,10 +112,13 @@ def _check_recording(run: Path, summary: dict) -> None:
     published = rec["published"]
     assert {"clock", "pose/truth", "path/local", "onboard/state", "mission/cmd"} <= set(published)
     missed = dict(rec["missed"])
-    # Scans are the one `drop` topic with a subscriber on every link: on a loaded 2-core
-    # machine (a full suite beside another) the recorder's link dropped 14 of 762.  Every other
-    # topic must arrive whole.
-    assert missed.pop("scan", 0) <= max(2, 0.05 * published.get("scan", 0)), rec
+    # `drop` topics (scans, and poses since they are latest-value: issue 15) may lose samples
+    # on a loaded 2-core machine before any subscriber sees them: the recorder's link dropped
+    # 14 of 762 scans with a full suite beside it.  Every `block` topic must arrive whole.
+    from common import topics
+
+    for name in [t for t in missed if (row := topics.find(t)) and row.qos.congestion == "drop"]:
+        assert missed.pop(name) <= max(2, 0.05 * published.get(name, 0)), (name, rec)
     assert missed == {}, rec
     reader = FlightReader(run / "flight.mcap")
     assert reader.info.finished and not reader.info.truncated
