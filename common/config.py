@@ -59,6 +59,21 @@ _ENV_RESERVED = {"FLEXHIL_PROFILE_DIR", "FLEXHIL_LOG_LEVEL", "FLEXHIL_RUNS_DIR",
 __all__ = ["Host"]
 
 
+
+def ipv4_address(value: str) -> str:
+    """``value`` if it is a dotted IPv4 address, else ``ValueError`` naming it.
+
+    The shared check of every parameter model's address fields (mocap, labsim, lidar, world),
+    for use in their ``field_validator``s.
+    """
+    import ipaddress
+
+    try:
+        ipaddress.IPv4Address(value)
+    except ValueError:
+        raise ValueError(f"{value!r} is not an IPv4 address") from None
+    return value
+
 class ZenohConfig(BaseModel):
     """How a service joins the Zenoh network."""
 

@@ -12,6 +12,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from common.config import ipv4_address
 from services.vehicle.params import VehicleParams
 
 
@@ -111,11 +112,7 @@ class Params(BaseModel):
     @field_validator("bind_address", "multicast_address", "multicast_interface")
     @classmethod
     def _ipv4(cls, v: str) -> str:
-        try:
-            ipaddress.IPv4Address(v)
-        except ValueError:
-            raise ValueError(f"{v!r} is not an IPv4 address") from None
-        return v
+        return ipv4_address(v)
 
     @field_validator("natnet_version")
     @classmethod

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-import ipaddress
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from common.config import ipv4_address
 
 
 class Params(BaseModel):
@@ -49,11 +50,7 @@ class Params(BaseModel):
     @field_validator("host")
     @classmethod
     def _ipv4(cls, v: str) -> str:
-        try:
-            ipaddress.IPv4Address(v)
-        except ValueError:
-            raise ValueError(f"{v!r} is not an IPv4 address") from None
-        return v
+        return ipv4_address(v)
 
     @field_validator("vertical_offset_mm")
     @classmethod

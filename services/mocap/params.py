@@ -7,6 +7,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from common.config import ipv4_address
+
 
 class Params(BaseModel):
     """NatNet client and pose conversion settings of the mocap bridge."""
@@ -76,11 +78,7 @@ class Params(BaseModel):
     @field_validator("server_address", "local_address", "multicast_address")
     @classmethod
     def _ipv4(cls, v: str) -> str:
-        try:
-            ipaddress.IPv4Address(v)
-        except ValueError:
-            raise ValueError(f"{v!r} is not an IPv4 address") from None
-        return v
+        return ipv4_address(v)
 
     @field_validator("body_name")
     @classmethod

@@ -7,12 +7,12 @@ time.  HIL profiles usually set ``scene: lab-pillars`` and keep the rest.
 
 from __future__ import annotations
 
-import ipaddress
 import math
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from common.config import ipv4_address
 from services.vehicle.params import VehicleParams
 
 
@@ -88,11 +88,7 @@ class LidarParams(_Strict):
     @field_validator("packets_host")
     @classmethod
     def _ipv4(cls, v: str) -> str:
-        try:
-            ipaddress.IPv4Address(v)
-        except ValueError:
-            raise ValueError(f"{v!r} is not an IPv4 address") from None
-        return v
+        return ipv4_address(v)
 
     @model_validator(mode="after")
     def _packets_need_vlp16(self) -> LidarParams:
