@@ -236,7 +236,10 @@ def test_old_pose_burst_after_a_stall_is_not_fresh(rig) -> None:
     after = [s.state for s in ground.states[n:]]
     assert "HOVER" not in after, after  # judged by arrival, the burst would have looked fresh
     assert ground.states[-1].state == "FAILSAFE_HOLD"
-    assert onboard.pose_stats["late"] >= 50, onboard.pose_stats
+    # Poses are latest-value (dropped, not queued, when the link is busy), so not all 50 need
+    # arrive; those that did were all judged late, for none of them ended the hold above.
+    assert onboard.pose_stats["late"] >= 1, onboard.pose_stats
+    assert onboard.pose_stats["late"] <= 50, onboard.pose_stats
     ground.pose_on = True  # the link is back: fresh poses end the hold
     assert wait_for(lambda: ground.states[-1].state == "HOVER", 2.0), ground.states[-1]
     assert "pose recovered" in ground.states[-1].reason

@@ -156,6 +156,25 @@ def _publish(bus: Bus, samples: dict[str, list[Message]]) -> None:
         time.sleep(0.005)
 
 
+def _lossy(topic: str) -> bool:
+    """Latest-value topics (poses) are dropped, not queued, when the link is busy."""
+    return topics.lookup(topic).qos.congestion == "drop"
+
+
+def _check_delivered(got: dict[str, list[Any]], sent: dict[str, list[Any]]) -> None:
+    """Every topic arrived whole and in order, but a latest-value one may miss a few samples
+    (at most a quarter: more is a recorder that cannot keep up, not the link)."""
+    assert set(got) == set(sent), f"topics: got {sorted(got)}, sent {sorted(sent)}"
+    for topic, msgs in sent.items():
+        have = got[topic]
+        if not _lossy(topic):
+            assert have == msgs, f"{topic}: {len(have)} of {len(msgs)}, or out of order"
+            continue
+        it = iter(msgs)
+        assert all(any(h == m for m in it) for h in have), f"{topic}: not a subsequence"
+        assert len(have) >= 0.75 * len(msgs), f"{topic}: {len(have)} of {len(msgs)}"
+
+
 def _mcap_messages(path: Path) -> tuple[Any, list[tuple[Any, Any, Any]]]:
     from mcap.reader import make_reader
 
@@ -201,17 +220,18 @@ def test_record_every_topic_and_read_it_back_with_mcap(tmp_path: Path) -> None:
     assert view == {"/view/pose/truth", "/view/pose/mocap"}
     assert by_topic["/view/pose/truth"][0][0].name == "foxglove.PoseInFrame"
     counts = {t: len(v) for t, v in by_topic.items() if t not in view}
-    assert counts == {t: len(m) for t, m in samples.items()}, "lost or extra messages"
-    assert len(by_topic["/view/pose/truth"]) == len(samples["pose/truth"])
+    assert len(by_topic["/view/pose/truth"]) == counts["pose/truth"]
+    assert len(by_topic["/view/pose/mocap"]) == counts["pose/mocap"]
     # Every recorded message decodes back to exactly what was published.
+    decoded: dict[str, list[Any]] = {}
     for topic, rows in by_topic.items():
         if topic in view:
             continue
         cls = topics.lookup(topic).message
         assert [r[1].metadata["type"] for r in rows] == [cls.__name__] * len(rows)
         assert rows[0][0].name == f"flexhil.{cls.__name__}"
-        for (_, _, data), sent in zip(rows, samples[topic]):
-            assert from_json(data, cls) == sent, topic
+        decoded[topic] = [from_json(data, cls) for _, _, data in rows]
+    _check_delivered(decoded, samples)
     # Metadata: the resolved profile (with every service's params) and the recorder's load.
     profile = json.loads(meta["profile"]["json"])
     assert profile["name"] == "sim"
@@ -378,8 +398,13 @@ def test_replay_on_the_bus_republishes_every_message(tmp_path: Path) -> None:
                                   "--connect", endpoint), cwd=tmp_path, env=_env(),
                              capture_output=True, text=True, timeout=120)
         assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+        # The replay has ended: wait for the last samples in flight (a few latest-value ones
+        # may never come), until all are in or nothing more arrives for 2 s.
+        seen, quiet_since = -1, time.monotonic()
         while sum(map(len, got.values())) < sum(map(len, samples.values())) and \
-                time.monotonic() - t0 < 60:
+                time.monotonic() - t0 < 60 and time.monotonic() - quiet_since < 2.0:
+            n = sum(map(len, got.values()))
+            if n != seen:
+                seen, quiet_since = n, time.monotonic()
             time.sleep(0.1)
-    assert {t: len(v) for t, v in got.items()} == {t: len(m) for t, m in samples.items()}
-    assert got["pose/truth"] == [m.stamp for m in samples["pose/truth"]]
+    _check_delivered(got, {t: [m.stamp for m in v] for t, v in samples.items()})

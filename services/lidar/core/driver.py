@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -120,8 +120,12 @@ class LidarDriver:
             (log.warning if first else log.debug)("datagram dropped (%s): %s", exc.reason, exc)
             return []
         self.stats.packets += 1
-        t_pkt = self.clock.resolve(pkt.timestamp_us, now_s)
-        sweeps = self.assembler.add(pkt, t_pkt)
+        self.clock.resolve(pkt.timestamp_us, now_s)
+        # Assembled on the sensor's own clock, so that the firing times within a sweep (what
+        # deskewing uses) never bend with the host's arrival jitter; only the stamp is moved
+        # onto the session clock, by the offset at the sweep's end.
+        sweeps = [replace(s, stamp_s=s.stamp_s + self.clock.offset_s)
+                  for s in self.assembler.add(pkt, self.clock.sensor_s)]
         self.stats.decode_s += time.process_time() - t0
         return self._keep(sweeps)
 

@@ -56,6 +56,11 @@ class PacketClock:
         self._offset: float | None = None
         self._hours = 0
         self._last_us: int | None = None
+        #: Sensor-clock seconds of the last resolved packet (unwrapped across hours; for
+        #: ``sensor`` stamps, the session-clock time itself).
+        self.sensor_s = 0.0
+        #: Session-clock minus sensor-clock seconds for the last resolved packet, s.
+        self.offset_s = 0.0
 
     def resolve(self, timestamp_us: int, now_s: float) -> float:
         """Session-clock seconds of ``timestamp_us`` received at ``now_s``."""
@@ -66,6 +71,7 @@ class PacketClock:
                 t -= 3600.0
             elif now_s - t > 1800.0:
                 t += 3600.0
+            self.sensor_s, self.offset_s = t, 0.0
             return t
         if self._last_us is not None and self._last_us - timestamp_us > US_PER_HOUR // 2:
             self._hours += 1  # the hour rolled over
@@ -80,6 +86,7 @@ class PacketClock:
             self._offset = lag
         else:
             self._offset = min(self._offset, lag)
+        self.sensor_s, self.offset_s = sensor, self._offset
         return sensor + self._offset
 
 
@@ -167,7 +174,10 @@ class SweepAssembler:
         self._t_first: float | None = None
 
     def add(self, pkt: Packet, t_packet_s: float) -> list[Sweep]:
-        """Add one packet whose timestamp is ``t_packet_s`` on the session clock.
+        """Add one packet whose timestamp is ``t_packet_s``, s, on one steady clock.
+
+        The sweeps' stamps are on that clock too: the session clock, or the sensor's own
+        (the driver's choice, which then moves the stamps onto the session clock).
 
         Returns the sweeps it completed (usually none, at most a couple).
         """
