@@ -6,11 +6,14 @@ same code runs K times faster than real time in simulation and at wall pace on a
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from typing import Any, Protocol
 
 from common.messages import Clock as ClockMsg
+
+log = logging.getLogger(__name__)
 
 
 class Clock(Protocol):
@@ -156,6 +159,48 @@ class RateLoop:
             # but let the caller see the stop flag at least every max_wall_s.
             if stop is None:
                 return False
+
+
+class OffsetEstimator:
+    """A device's free-running clock mapped onto the session clock by its latency floor.
+
+    A device (a LIDAR without GPS, a flight controller's boot clock) stamps its samples on its
+    own clock; their arrival time on ours is that stamp plus a fixed offset plus a transport
+    delay that is never negative.  The smallest ``arrival - stamp`` seen is the best offset
+    estimate (the one-way counterpart of MAVLink TIMESYNC), so samples keep their own spacing
+    instead of the host's arrival jitter.  When the two disagree by more than ``resync_s`` (the
+    device rebooted, its clock stepped) the estimate is re-anchored at the newest sample.
+
+    Parameters
+    ----------
+    resync_s
+        Largest tolerated disagreement, s.
+    """
+
+    def __init__(self, resync_s: float = 0.5) -> None:
+        if not resync_s > 0:
+            raise ValueError(f"resync_s must be > 0, got {resync_s}")
+        self.resync_s = float(resync_s)
+        #: Times re-anchored (after the first sample).
+        self.resyncs = 0
+        #: Session minus device seconds; None before the first sample.
+        self.offset_s: float | None = None
+
+    def resolve(self, device_s: float, arrived_s: float) -> float:
+        """Session-clock seconds of a sample stamped ``device_s`` that arrived at ``arrived_s``.
+
+        Returns the same (monotone) mapping for every sample until the offset improves.
+        """
+        lag = arrived_s - device_s
+        if self.offset_s is None or abs(lag - self.offset_s) > self.resync_s:
+            if self.offset_s is not None:
+                self.resyncs += 1
+                log.warning("device clock off the session clock by %.3f s: re-anchored",
+                            lag - self.offset_s)
+            self.offset_s = lag
+        else:
+            self.offset_s = min(self.offset_s, lag)
+        return device_s + self.offset_s
 
 
 def make_clock(profile: Any, bus: Any) -> Clock:

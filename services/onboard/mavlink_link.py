@@ -3,7 +3,9 @@
 It keeps one pymavlink connection to the autopilot and runs three threads:
 
 - *rx*: reads every message (deadline 0.1 s per read), tracks the autopilot's HEARTBEAT
-  (armed flag, custom mode), COMMAND_ACK, EXTENDED_SYS_STATE and LOCAL_POSITION_NED;
+  (armed flag, custom mode), COMMAND_ACK, EXTENDED_SYS_STATE and LOCAL_POSITION_NED, and, when
+  an IMU rate is asked for, hands each HIGHRES_IMU (with the latest ATTITUDE_QUATERNION) to
+  ``on_imu`` in ENU/FLU, as :class:`ImuSample`;
 - *heartbeat*: our own HEARTBEAT (onboard controller) at ``heartbeat_rate_hz``;
 - *actions*: arming / mode switch / land / disarm requests, each a sequence of COMMAND_LONGs
   whose COMMAND_ACK is awaited with a deadline and retried, so the control loop never blocks.
@@ -40,9 +42,11 @@ import math
 import queue
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import numpy.typing as npt
 
 # Only the MAVLink 2 "common" dialect, not pymavlink.mavutil: mavutil drags in every dialect
@@ -50,7 +54,7 @@ import numpy.typing as npt
 from pymavlink.dialects.v20 import common as mav
 
 from common.errors import ConfigError, MavlinkError
-from common.geometry import enu_to_ned, euler_ned_frd
+from common.geometry import enu_to_ned, euler_ned_frd, quat_ned_frd_to_enu_flu
 from services.onboard.core.connection import parse_connection
 from services.onboard.core.machine import AutopilotIn
 from services.onboard.transport import Transport, open_transport
@@ -90,6 +94,12 @@ MUTED_STREAMS = (
     mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
 )
 
+#: The IMU streams, asked for at ``imu_rate_hz`` when the onboard publishes ``imu``.
+IMU_STREAMS = (mav.MAVLINK_MSG_ID_HIGHRES_IMU, mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION)
+
+#: HIGHRES_IMU fields_updated bits of the accelerometer and gyroscope (x, y, z each).
+_HIGHRES_ACC_GYRO = 0x3F
+
 #: Pause before retrying a command the autopilot temporarily rejected (s).
 TEMP_REJECT_BACKOFF_S = 0.4
 
@@ -117,6 +127,28 @@ class LinkStats:
     foreign_datagrams: int = 0
     send_errors: int = 0
     last_setpoint_wall: float = 0.0
+    imu_rx: int = 0
+    imu_rejected: int = 0
+
+
+@dataclass(frozen=True)
+class ImuSample:
+    """One flight-controller IMU sample, converted out of NED/FRD.
+
+    Attributes
+    ----------
+    time_s : the autopilot's clock (HIGHRES_IMU ``time_usec``, usually since boot), s.
+    angular_velocity_radps : (3,) body FLU, rad/s.
+    linear_acceleration_mps2 : (3,) body FLU specific force (gravity included: +9.81 on z at
+        rest), m/s^2.
+    orientation : (x, y, z, w) body FLU -> world ENU from the latest ATTITUDE_QUATERNION, or
+        None before the first.
+    """
+
+    time_s: float
+    angular_velocity_radps: tuple[float, float, float]
+    linear_acceleration_mps2: tuple[float, float, float]
+    orientation: tuple[float, float, float, float] | None
 
 
 class MavlinkLink:
@@ -136,6 +168,9 @@ class MavlinkLink:
         Deadline per COMMAND_ACK and tries per command.
     mute_telemetry
         Ask the autopilot to stop the streams in :data:`MUTED_STREAMS` on this link.
+    imu_rate_hz, on_imu
+        Ask for :data:`IMU_STREAMS` at this rate (0: muted with the rest) and call ``on_imu``
+        with each :class:`ImuSample` (from the rx thread; it must not block).
     signing_key, signing_link_id
         MAVLink 2 signing: the shared 32-byte key (None: unsigned) and our link id.
     """
@@ -144,9 +179,16 @@ class MavlinkLink:
                  source_component: int = 191, heartbeat_rate_hz: float = 1.0,
                  heartbeat_timeout_s: float = 3.0, ack_timeout_s: float = 1.5,
                  retries: int = 3, mute_telemetry: bool = True,
-                 signing_key: bytes | None = None, signing_link_id: int = 0) -> None:
+                 signing_key: bytes | None = None, signing_link_id: int = 0,
+                 imu_rate_hz: float = 0.0,
+                 on_imu: Callable[[ImuSample], None] | None = None) -> None:
         if autopilot not in ("px4", "ardupilot"):
             raise ConfigError(f"autopilot must be px4 or ardupilot, got {autopilot!r}")
+        if not (math.isfinite(imu_rate_hz) and 0.0 <= imu_rate_hz <= 1000.0):
+            raise ConfigError(f"imu_rate_hz must be within 0..1000, got {imu_rate_hz}")
+        self.imu_rate_hz = float(imu_rate_hz)
+        self.on_imu = on_imu
+        self._attitude_xyzw: tuple[float, float, float, float] | None = None
         parse_connection(connection)  # fail early on a malformed string
         self.connection = connection
         self.autopilot = autopilot
@@ -445,8 +487,8 @@ class MavlinkLink:
                 log.info("autopilot %d/%d up: %s, %s", self._target_system,
                          self._target_component, self.mode,
                          "armed" if self._armed else "disarmed")
-                if self.mute_telemetry:
-                    self.request("mute")
+                if self.mute_telemetry or self.imu_rate_hz > 0:
+                    self.request("streams")
             return
         if kind == "COMMAND_ACK":
             ts = int(getattr(msg, "target_system", 0) or 0)
@@ -466,8 +508,48 @@ class MavlinkLink:
             with self._cond:
                 self._local_z_ned = float(msg.z)
             return
+        if kind == "ATTITUDE_QUATERNION":
+            q = (float(msg.q2), float(msg.q3), float(msg.q4), float(msg.q1))
+            n = math.sqrt(sum(c * c for c in q))
+            if math.isfinite(n) and abs(n - 1.0) < 0.01:
+                xyzw = quat_ned_frd_to_enu_flu(np.array(q) / n)
+                self._attitude_xyzw = (float(xyzw[0]), float(xyzw[1]), float(xyzw[2]),
+                                       float(xyzw[3]))
+            else:
+                self._reject_imu(f"ATTITUDE_QUATERNION not a unit quaternion (norm {n})")
+            return
+        if kind == "HIGHRES_IMU":
+            if self.on_imu is not None and self.imu_rate_hz > 0:
+                self._imu(msg)
+            return
         if kind == "STATUSTEXT":
             log.info("autopilot: %s", getattr(msg, "text", ""))
+
+    def _imu(self, msg: Any) -> None:
+        vals = (msg.xgyro, msg.ygyro, msg.zgyro, msg.xacc, msg.yacc, msg.zacc)
+        if int(msg.fields_updated) & _HIGHRES_ACC_GYRO != _HIGHRES_ACC_GYRO:
+            self._reject_imu(f"HIGHRES_IMU without accelerometer and gyroscope "
+                             f"(fields_updated 0x{int(msg.fields_updated):x})")
+            return
+        # Beyond any MEMS IMU's range (2000 deg/s, 16 g ~ 160 m/s^2, with margin): corrupt.
+        if not all(math.isfinite(v) for v in vals) or max(map(abs, vals[:3])) > 50.0 or \
+                max(map(abs, vals[3:])) > 500.0:
+            self._reject_imu(f"HIGHRES_IMU out of range: {vals}")
+            return
+        gx, gy, gz, ax, ay, az = (float(v) for v in vals)
+        sample = ImuSample(time_s=int(msg.time_usec) * 1e-6,
+                           angular_velocity_radps=(gx, -gy, -gz),
+                           linear_acceleration_mps2=(ax, -ay, -az),
+                           orientation=self._attitude_xyzw)
+        self.stats.imu_rx += 1
+        assert self.on_imu is not None
+        self.on_imu(sample)
+
+    def _reject_imu(self, why: str) -> None:
+        self.stats.imu_rejected += 1
+        n = self.stats.imu_rejected
+        if n <= 10 or n % 100 == 0:
+            log.warning("IMU sample dropped (%d so far): %s", n, why)
 
     # ------------------------------------------------------------------ commands
 
@@ -574,23 +656,33 @@ class MavlinkLink:
             log.warning("NAV_LAND refused (%s): switching to AUTO.LAND", exc)
             self.set_mode("AUTO.LAND", PX4_AUTO, PX4_AUTO_LAND)
 
-    def mute_streams(self) -> None:
-        """Ask the autopilot to stop streams the onboard never reads, on this link only.
+    def set_streams(self) -> None:
+        """Ask the autopilot to stop streams the onboard never reads, and for the IMU streams
+        at ``imu_rate_hz`` when asked for, on this link only.
 
         PX4 applies MAV_CMD_SET_MESSAGE_INTERVAL to the link it arrives on, so a GCS or MAVSDK
         on another link is unaffected; on a slow board this is most of the rx CPU.  A refusal
-        is harmless (logged).
+        to mute is harmless (logged); a refusal of the IMU rate is a warning (SLAM then gets
+        the autopilot's default rate, or none).
         """
-        for msg_id in MUTED_STREAMS:
+        want_imu = self.imu_rate_hz > 0
+        plan: list[tuple[int, float]] = []
+        if self.mute_telemetry:
+            plan += [(m, -1.0) for m in MUTED_STREAMS if not (want_imu and m in IMU_STREAMS)]
+        if want_imu:
+            plan += [(m, 1e6 / self.imu_rate_hz) for m in IMU_STREAMS]
+        for msg_id, interval_us in plan:
             try:
-                result = self.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, -1,
+                result = self.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval_us,
                                       timeout_s=min(self.ack_timeout_s, 0.5))
             except MavlinkError as exc:
-                log.info("cannot mute message %d: %s", msg_id, exc)
+                (log.warning if interval_us > 0 else log.info)(
+                    "cannot set the interval of message %d: %s", msg_id, exc)
                 return
             if result != mav.MAV_RESULT_ACCEPTED:
-                log.info("autopilot keeps streaming message %d (%s)", msg_id,
-                         _ACK_NAMES.get(result, result))
+                (log.warning if interval_us > 0 else log.info)(
+                    "autopilot refused interval %.0f us for message %d (%s)", interval_us,
+                    msg_id, _ACK_NAMES.get(result, result))
 
     # ------------------------------------------------------------------ async requests
 
@@ -624,8 +716,8 @@ class MavlinkLink:
                     self.land()
                 elif action == "disarm":
                     self.arm(False)
-                elif action == "mute":
-                    self.mute_streams()
+                elif action == "streams":
+                    self.set_streams()
                 log.info("%s done (mode %s, %s)", action, self.mode,
                          "armed" if self._armed else "disarmed")
             except MavlinkError as exc:

@@ -57,6 +57,15 @@ class Params(BaseModel):
         True, description="ask the autopilot (MAV_CMD_SET_MESSAGE_INTERVAL, this link only) to "
         "stop IMU/attitude/altitude/global-position streams the onboard does not read"
     )
+    publish_imu: bool = Field(
+        False, description="publish the autopilot's IMU (HIGHRES_IMU with ATTITUDE_QUATERNION, "
+        "asked for at imu_rate_hz) on `imu`, stamped on the session clock (hil-slam, "
+        "autonomous: true; sim-slam takes the world's)"
+    )
+    imu_rate_hz: float = Field(
+        200.0, ge=50.0, le=1000.0, description="IMU stream rate asked of the autopilot when "
+        "publishing `imu` (Hz; PX4 streams HIGHRES_IMU at up to its sensor rate)"
+    )
     forward_pose: bool = Field(
         False, description="forward the navigation pose to the autopilot as "
         "VISION_POSITION_ESTIMATE (HIL profiles: true)"

@@ -29,9 +29,10 @@ from typing import Any
 
 import numpy as np
 
-from common.errors import MavlinkError
+from common.clock import OffsetEstimator
+from common.errors import FlexhilError, MavlinkError
 from common.geometry import yaw_of
-from common.messages import Event, ExploreStatus, MissionCmd, OnboardState, Path, Pose
+from common.messages import Event, ExploreStatus, Imu, MissionCmd, OnboardState, Path, Pose
 from common.messages import Setpoint as SetpointMsg
 from services.onboard.core.machine import (
     AIRBORNE,
@@ -170,6 +171,21 @@ class Onboard:
         #: Poses dropped for a stamp going ``backwards`` or repeated (``duplicate``), stamped in
         #: the ``future``; ``late``: kept but older than the hold timeout when they arrived.
         self.pose_stats = {"backwards": 0, "duplicate": 0, "future": 0, "late": 0}
+        self._imu_clock = OffsetEstimator()
+
+    # -------------------------------------------------------------- the autopilot's IMU
+
+    def on_imu(self, sample: Any) -> None:
+        """Publish one autopilot IMU sample (:class:`~services.onboard.mavlink_link.ImuSample`)
+        on ``imu``, its autopilot-clock time mapped onto the session clock (latency floor)."""
+        stamp = self._imu_clock.resolve(sample.time_s, float(self.clock.now()))
+        try:
+            self.bus.publish("imu", Imu(
+                stamp=stamp, angular_velocity_radps=sample.angular_velocity_radps,
+                linear_acceleration_mps2=sample.linear_acceleration_mps2,
+                orientation=sample.orientation))
+        except (FlexhilError, ValueError) as exc:  # a sample pydantic refuses: never the link
+            log.warning("autopilot IMU sample not published: %s", exc)
 
     # -------------------------------------------------------------- subscriptions
 
@@ -453,7 +469,8 @@ def make_link(params: Params, signing_key: bytes | None = None) -> Any:
                        heartbeat_rate_hz=params.heartbeat_rate_hz,
                        heartbeat_timeout_s=params.heartbeat_timeout_s,
                        ack_timeout_s=params.ack_timeout_s, retries=params.command_retries,
-                       mute_telemetry=params.mute_telemetry)
+                       mute_telemetry=params.mute_telemetry,
+                       imu_rate_hz=params.imu_rate_hz if params.publish_imu else 0.0)
 
 
 def run(ctx: Any) -> None:
@@ -470,10 +487,13 @@ def run(ctx: Any) -> None:
         from services.protocols.mavlink_signing import profile_key
 
         key = profile_key(ctx.profile)
-    link = make_link(params, key).open()
+    link = make_link(params, key)
     try:
         onboard = Onboard(params, ctx.bus, link, ctx.clock, pose_topic=ctx.profile.pose_topic,
                           stats_path=stats_path)
+        if params.publish_imu and hasattr(link, "on_imu"):
+            link.on_imu = onboard.on_imu
+        link.open()
         onboard.subscribe()
         # Everything allocated so far (modules, pydantic schemas, Zenoh, pymavlink tables) lives
         # for the whole run: move it out of the collector's sight so a full collection does

@@ -248,7 +248,9 @@ def test_generated_rules_follow_the_specs(tmp_path: Path) -> None:
     assert putters["pose/truth"] == ["labsim", "world"]
     assert putters["pose/estimate"] == ["slam"]
     assert sorted(n for n, i in idents.items() if k("map") in i.answer) == ["mapper"]
-    assert idents["onboard"].put == (k("onboard/state"),)
+    # The onboard also puts the flight controller's IMU (hil-slam, autonomous).
+    assert putters["imu"] == ["onboard", "world"]
+    assert sorted(idents["onboard"].put) == sorted((k("onboard/state"), k("imu")))
     assert idents["onboard"].tokens == (keys.alive("uav1", "onboard"),)
     assert keys.alive("uav1", "recorder") in idents["supervisor"].tokens
     acl = security.access_control(list(idents.values()), "uav1")

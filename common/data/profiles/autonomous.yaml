@@ -39,4 +39,5 @@ services:
   onboard:
     host: onboard
     # A real flight controller on the companion computer's serial port, fusing the SLAM pose.
-    params: {connection: "/dev/ttyUSB0,921600", forward_pose: true}
+    # Its IMU (HIGHRES_IMU over MAVLink) goes on `imu` for SLAM.
+    params: {connection: "/dev/ttyUSB0,921600", forward_pose: true, publish_imu: true}

@@ -61,8 +61,11 @@ services:
   onboard:
     host: onboard
     # The autopilot fuses the mocap pose (PX4 EKF2 vision fusion), like on the real vehicle.
+    # SLAM takes the flight controller's IMU (HIGHRES_IMU over MAVLink), as on the real
+    # vehicle: the twin simulates no IMU.
     params:
       forward_pose: true
+      publish_imu: true
       takeoff_altitude_m: 1.2
       geofence_min_m: [-3.8, -2.8, -0.5]
       geofence_max_m: [3.8, 2.8, 2.6]

@@ -16,6 +16,7 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
+from common.clock import OffsetEstimator
 from common.errors import LidarError
 from services.protocols.velodyne.layout import LASERS, US_PER_HOUR
 from services.protocols.velodyne.reader import Calibration, Packet, packet_points
@@ -52,8 +53,7 @@ class PacketClock:
             raise LidarError("config", f"stamp source {source!r} is not 'sensor' or 'host'")
         self.source = source
         self.resync_s = float(resync_s)
-        self.resyncs = 0
-        self._offset: float | None = None
+        self._floor = OffsetEstimator(resync_s)
         self._hours = 0
         self._last_us: int | None = None
         #: Sensor-clock seconds of the last resolved packet (unwrapped across hours; for
@@ -77,17 +77,14 @@ class PacketClock:
             self._hours += 1  # the hour rolled over
         self._last_us = timestamp_us
         sensor = self._hours * 3600.0 + timestamp_us * 1e-6
-        lag = now_s - sensor
-        if self._offset is None or abs(lag - self._offset) > self.resync_s:
-            if self._offset is not None:
-                self.resyncs += 1
-                log.warning("VLP-16 clock off the session clock by %.3f s: re-anchored",
-                            lag - self._offset)
-            self._offset = lag
-        else:
-            self._offset = min(self._offset, lag)
-        self.sensor_s, self.offset_s = sensor, self._offset
-        return sensor + self._offset
+        t = self._floor.resolve(sensor, now_s)
+        self.sensor_s, self.offset_s = sensor, t - sensor
+        return t
+
+    @property
+    def resyncs(self) -> int:
+        """Times the host-stamped clock was re-anchored."""
+        return self._floor.resyncs
 
 
 @dataclass(frozen=True)
