@@ -168,13 +168,17 @@ class OffsetEstimator:
     own clock; their arrival time on ours is that stamp plus a fixed offset plus a transport
     delay that is never negative.  The smallest ``arrival - stamp`` seen is the best offset
     estimate (the one-way counterpart of MAVLink TIMESYNC), so samples keep their own spacing
-    instead of the host's arrival jitter.  When the two disagree by more than ``resync_s`` (the
-    device rebooted, its clock stepped) the estimate is re-anchored at the newest sample.
+    instead of the host's arrival jitter, and a burst delivered late after a link stall keeps
+    the times it was taken at.  A sample that comes *sooner* than the floor lowers it at once
+    (a smaller delay is always nearer the truth; by more than ``resync_s`` it is counted as a
+    re-anchoring: the device clock jumped ahead).  Samples that all come later than the floor
+    by more than ``resync_s`` for ``resync_s`` of arrival time (the device rebooted, its clock
+    stepped back) re-anchor it on the newest.
 
     Parameters
     ----------
     resync_s
-        Largest tolerated disagreement, s.
+        Largest tolerated disagreement, s, and how long a larger one must last.
     """
 
     def __init__(self, resync_s: float = 0.5) -> None:
@@ -185,22 +189,34 @@ class OffsetEstimator:
         self.resyncs = 0
         #: Session minus device seconds; None before the first sample.
         self.offset_s: float | None = None
+        self._late_since: float | None = None
 
     def resolve(self, device_s: float, arrived_s: float) -> float:
-        """Session-clock seconds of a sample stamped ``device_s`` that arrived at ``arrived_s``.
-
-        Returns the same (monotone) mapping for every sample until the offset improves.
-        """
+        """Session-clock seconds of a sample stamped ``device_s`` that arrived at ``arrived_s``."""
         lag = arrived_s - device_s
-        if self.offset_s is None or abs(lag - self.offset_s) > self.resync_s:
-            if self.offset_s is not None:
-                self.resyncs += 1
-                log.warning("device clock off the session clock by %.3f s: re-anchored",
-                            lag - self.offset_s)
+        if self.offset_s is None:
             self.offset_s = lag
+        elif lag <= self.offset_s:
+            if self.offset_s - lag > self.resync_s:
+                self._resynced(lag)
+            self.offset_s = lag
+            self._late_since = None
+        elif lag - self.offset_s > self.resync_s:
+            if self._late_since is None:
+                self._late_since = arrived_s
+            elif arrived_s - self._late_since >= self.resync_s:
+                self._resynced(lag)
+                self.offset_s = lag
+                self._late_since = None
         else:
-            self.offset_s = min(self.offset_s, lag)
+            self._late_since = None
         return device_s + self.offset_s
+
+    def _resynced(self, lag: float) -> None:
+        self.resyncs += 1
+        assert self.offset_s is not None
+        log.warning("device clock off the session clock by %.3f s: re-anchored",
+                    lag - self.offset_s)
 
 
 def make_clock(profile: Any, bus: Any) -> Clock:

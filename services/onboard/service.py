@@ -172,6 +172,9 @@ class Onboard:
         #: the ``future``; ``late``: kept but older than the hold timeout when they arrived.
         self.pose_stats = {"backwards": 0, "duplicate": 0, "future": 0, "late": 0}
         self._imu_clock = OffsetEstimator()
+        self._imu_last_stamp: float | None = None
+        #: Autopilot IMU samples dropped because their stamp did not increase.
+        self.imu_stats = {"reordered": 0}
 
     # -------------------------------------------------------------- the autopilot's IMU
 
@@ -179,6 +182,16 @@ class Onboard:
         """Publish one autopilot IMU sample (:class:`~services.onboard.mavlink_link.ImuSample`)
         on ``imu``, its autopilot-clock time mapped onto the session clock (latency floor)."""
         stamp = self._imu_clock.resolve(sample.time_s, float(self.clock.now()))
+        if self._imu_last_stamp is not None and stamp <= self._imu_last_stamp:
+            # The floor dropped (samples queued before we read the port came first, or the
+            # autopilot rebooted): consumers need increasing stamps, so these few go.
+            self.imu_stats["reordered"] += 1
+            n = self.imu_stats["reordered"]
+            if n <= 3 or n % 500 == 0:
+                log.info("autopilot IMU sample at %.4f s not after %.4f s: dropped (%d so "
+                         "far)", stamp, self._imu_last_stamp, n)
+            return
+        self._imu_last_stamp = stamp
         try:
             self.bus.publish("imu", Imu(
                 stamp=stamp, angular_velocity_radps=sample.angular_velocity_radps,
@@ -443,6 +456,7 @@ class Onboard:
         data = self.stats.summary(1.0 / self.params.loop_rate_hz)
         data["final_state"] = self.state.phase.value
         data.update({f"poses_{k}": v for k, v in self.pose_stats.items()})
+        data.update({f"imu_{k}": v for k, v in self.imu_stats.items()})
         link_stats = getattr(self.link, "stats", None)
         if link_stats is not None:
             data.update({f"link_{k}": v for k, v in vars(link_stats).items()})

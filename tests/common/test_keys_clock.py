@@ -67,3 +67,26 @@ def test_wall_clock_sleep_stops_on_event() -> None:
     stop = threading.Event()
     stop.set()
     assert WallClock().sleep_until(time.time() + 10, stop) is False
+
+
+def test_offset_estimator_keeps_the_latency_floor_through_stalls_and_reboots() -> None:
+    from common.clock import OffsetEstimator
+
+    e = OffsetEstimator(resync_s=0.5)
+    # Device time 0 at session 1000; deliveries take 2..10 ms.
+    assert e.resolve(0.000, 1000.010) == pytest.approx(1000.010)
+    assert e.resolve(0.005, 1000.007) == pytest.approx(1000.007)  # a faster one: the floor
+    assert e.resolve(0.010, 1000.019) == pytest.approx(1000.012)  # a slower one keeps it
+    # A 3 s stall, then the queued samples at once: stamped when taken, not when delivered.
+    burst = [e.resolve(0.010 + 0.005 * k, 1003.5) for k in range(1, 50)]
+    assert burst == pytest.approx([1000.012 + 0.005 * k for k in range(1, 50)])
+    assert e.resyncs == 0
+    # The device reboots: its clock restarts at 0 at session 1010.  Samples look 1010 s late;
+    # after resync_s of that the floor is re-anchored on them.
+    t = [e.resolve(0.01 * k, 1010.0 + 0.01 * k + 0.002) for k in range(60)]
+    assert e.resyncs == 1
+    assert t[-1] == pytest.approx(1010.0 + 0.59 + 0.002)
+    # The device clock jumps ahead (set from GPS): adopted at once, counted.
+    assert e.resolve(5000.0, 1011.0) == pytest.approx(1011.0) and e.resyncs == 2
+    with pytest.raises(ValueError):
+        OffsetEstimator(resync_s=0.0)

@@ -159,3 +159,19 @@ def test_blocked_start_steps_out_first() -> None:
     assert res.ok, res.reason
     assert gp.path_free(index, res.path[1:])
     assert np.linalg.norm(res.path[1] - start) <= gp.p.escape_radius_m + 1e-9
+
+
+def test_take_off_from_a_mapped_floor_climbs_then_plans() -> None:
+    """On the ground (a LIDAR on top maps the floor around it) the climb is not a collision."""
+    gp = _planner(z_min_m=0.6, z_max_m=2.0)
+    xs = np.arange(-3.0, 3.0, RES) + RES / 2
+    floor = np.array([(x, y, RES / 2) for x in xs for y in xs])
+    trunk = geo.trunk_voxels(1.0, 0.0, 0.3)
+    index = OccupiedIndex(np.vstack([floor, trunk]), RES)
+    start = np.array([-2.0, 0.0, 0.05])
+    assert index.any_in_cylinder(start, gp.p.robot_radius_m, gp.p.robot_height_m)
+    res = gp.plan(index, start, (2.5, 0.0, 1.2))
+    assert res.ok, res.reason
+    assert res.path[1][:2] == pytest.approx(start[:2]) and res.path[1][2] == pytest.approx(0.6)
+    assert gp.path_free(index, res.path[1:])  # past the climb, clear of the floor and trunk
+    assert _min_clearance(res.path[1:], trunk, gp.p.robot_height_m / 2) >= gp.p.robot_radius_m

@@ -22,6 +22,8 @@ Additions the paper leaves open, with the reasons:
 * A start pose that touches an occupied voxel (map noise, a trunk seen late) would make every
   path collide at its first sample; the planner first steps to the nearest free pose within
   ``escape_radius_m``.
+* A start below the altitude band (on the ground, taking off) begins with the vertical climb
+  into it, unchecked: the LIDAR maps the floor under the vehicle, which every climb touches.
 * A final shortcut pass drops waypoints whose neighbours see each other freely: the paper's
   single path around each box often leaves detours that are no longer needed.
 * Unknown space: free by default (``unknown_is_free``).  Exploration goals sit on the frontier,
@@ -239,10 +241,14 @@ class GlobalPlanner:
         self, index: OccupiedIndex, path: list[FloatArray], state_fn: StateFn | None
     ) -> int | None:
         # A blocked start's first segment (start -> escape pose) necessarily collides: the
-        # escape pose was checked free when it was found, so that segment is skipped.
+        # escape pose was checked free when it was found, so that segment is skipped.  So is
+        # the climb from below the altitude band (a vehicle on the ground or taking off): it
+        # starts on the mapped floor, and it is the take-off's vertical, not a path to plan.
         for i in range(0, len(path) - 1):
             if not self.segment_free(index, path[i], path[i + 1], state_fn):
-                if i == 0 and len(path) > 2 and self._start_blocked(index, path[0]):
+                if i == 0 and len(path) > 2 and (
+                        self._start_blocked(index, path[0])
+                        or path[0][2] < self.p.z_min_m - 1e-9):
                     continue
                 return i
         return None
