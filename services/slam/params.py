@@ -35,4 +35,12 @@ class Params(BaseModel):
     publish_deskewed: bool = Field(
         True, description="publish scan/deskewed: each scan de-skewed to its stamp and posed "
         "by the estimate, the mapper's input in the SLAM profiles")
+    predict_rate_hz: float = Field(
+        0.0, ge=0.0, le=400.0, description="publish pose/estimate at up to this rate between "
+        "scans, the last scan's estimate carried forward on the IMU samples since (0: once per "
+        "scan).  A vehicle flying on the estimate then gets a pose as fresh as the IMU's "
+        "instead of one a sweep and a registration old")
+    predict_horizon_s: float = Field(
+        0.5, gt=0.0, le=5.0, description="predict at most this long past the last scan, s; "
+        "then the estimate goes stale and the vehicle's failsafe decides")
     log_interval_s: float = Field(10.0, gt=0.0, description="status line period, s (wall)")

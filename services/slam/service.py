@@ -11,10 +11,17 @@ The estimator has to start somewhere: the first estimate is seeded from ``pose/<
 never an input again, only the reference of the error the service reports (``Pose.error_m``
 and the log), the evaluation the SLAM profiles are about.
 
-Bus callbacks only queue: IMU samples into a buffer, scans into a short drop-oldest inbox
-(a slow estimator then skips scans instead of lagging), so the estimator runs on the service
-thread.  Bad input (malformed scans, IMU going back in time) is counted and logged at a limited
-rate and never stops the service.
+With ``predict_rate_hz`` > 0 and IMU samples coming, ``pose/estimate`` also carries, between
+scans, the last scan's estimate propagated on each newer IMU sample
+(:class:`~services.slam.core.imu.PosePredictor`), at up to that rate and with that scan's
+health: the pose an autopilot's EKF would output.  Every scan resets the prediction; a lost
+scan ends it (the lost estimate is then published as it is).  Stamps on ``pose/estimate``
+always increase: a scan estimate older than the last prediction published is not sent again.
+
+Bus callbacks only queue (IMU samples into a buffer, scans into a short drop-oldest inbox: a
+slow estimator then skips scans instead of lagging) or predict, so the estimator runs on the
+service thread.  Bad input (malformed scans, IMU going back in time) is counted and logged at
+a limited rate and never stops the service.
 """
 
 from __future__ import annotations
@@ -32,6 +39,7 @@ from common.errors import FlexhilError, SensorError
 from common.geometry import compose
 from common.messages import Imu, Pose, Scan, Transform
 from common.runtime import ServiceContext
+from services.slam.core.imu import PosePredictor
 from services.slam.core.pipeline import Estimate, ImuBatch, Slam
 from services.slam.params import Params
 
@@ -74,6 +82,8 @@ class SlamStats:
     bad: Counter[str] = field(default_factory=Counter)
     step_ms: list[float] = field(default_factory=list)
     error_m: list[float] = field(default_factory=list)
+    predicted: int = 0
+    superseded: int = 0
 
     def summary(self) -> dict[str, float | int | dict[str, int]]:
         """JSON-able figures: scans, health counts, ms per scan, error vs reference (m)."""
@@ -86,6 +96,7 @@ class SlamStats:
             "error_rmse_m": None if err is None else round(float(np.sqrt(np.mean(err ** 2))), 4),
             "error_max_m": None if err is None else round(float(err.max()), 4),
             "error_samples": 0 if err is None else len(err),
+            "predicted": self.predicted, "superseded": self.superseded,
         }
 
 
@@ -112,21 +123,79 @@ class SlamNode:
         self._bad_logged = 0.0
         self._mount = (np.asarray(params.core.lidar_position_body_m, dtype=np.float64),
                        np.asarray(params.core.lidar_orientation_body, dtype=np.float64))
+        self._predictor = PosePredictor(params.core.gravity_mps2, params.predict_horizon_s)
+        self._predicted_from: Estimate | None = None
+        self._next_prediction_s = -float("inf")
+        #: Stamp of the newest pose handed out for publishing (both paths), s.
+        self.last_published_s = -float("inf")
 
     # ------------------------------------------------------------------ inputs (callbacks)
 
-    def on_imu(self, msg: Imu) -> None:
-        """Buffer one IMU sample (bus thread)."""
+    def on_imu(self, msg: Imu) -> Pose | None:
+        """Buffer one IMU sample (bus thread); return the predicted pose to publish, if one
+        is due (``predict_rate_hz``)."""
         with self._lock:
             if msg.stamp <= self._last_imu_s:
                 self._bad("imu_order", f"IMU stamp {msg.stamp:.4f} s not after "
                           f"{self._last_imu_s:.4f} s: dropped")
-                return
+                return None
             self._last_imu_s = msg.stamp
             self._imu.append((msg.stamp, msg.angular_velocity_radps,
                               msg.linear_acceleration_mps2))
             while self._imu and self._imu[0][0] < msg.stamp - self.params.imu_buffer_s:
                 self._imu.popleft()
+            if self.params.predict_rate_hz <= 0:
+                return None
+            state = self._predictor.add(msg.stamp, msg.angular_velocity_radps,
+                                        msg.linear_acceleration_mps2)
+            src = self._predicted_from
+            if src is None or msg.stamp < self._next_prediction_s or \
+                    msg.stamp <= self.last_published_s:
+                return None
+            if src.health.value == "lost":
+                # Lost: say so at the same rate (the scan's own pose is older than the last
+                # prediction, and would reach consumers as a stamp going backwards).
+                est = Estimate(stamp_s=msg.stamp, position=src.position,
+                               orientation=src.orientation, velocity=np.zeros(3),
+                               health=src.health, reason=src.reason)
+            elif state is None:
+                return None  # beyond the horizon: nothing fresh to say
+            else:
+                est = Estimate(stamp_s=msg.stamp, position=state.position.copy(),
+                               orientation=state.rotation.as_quat(),
+                               velocity=state.velocity.copy(), health=src.health,
+                               reason=src.reason)
+            # A tenth of a period early still counts: IMU stamps jitter around their grid.
+            self._next_prediction_s = msg.stamp + 0.9 / self.params.predict_rate_hz
+            self.last_published_s = msg.stamp
+            self.stats.predicted += 1
+        return self.pose_of(est)
+
+    def publishable(self, pose: Pose) -> bool:
+        """Whether a scan's pose is newer than every pose handed out (then it counts as
+        handed out); an older one would reach consumers as a stamp going backwards."""
+        with self._lock:
+            if pose.stamp <= self.last_published_s:
+                self.stats.superseded += 1
+                return False
+            self.last_published_s = pose.stamp
+            return True
+
+    def _predict_from(self, est: Estimate) -> None:
+        """Restart the prediction at a scan's estimate, replaying the IMU samples buffered
+        after its stamp (they arrived while the scan was being registered)."""
+        if self.params.predict_rate_hz <= 0 or self.slam is None:
+            return
+        lost = est.health.value == "lost"
+        state = None if lost else self.slam.imu_state()
+        with self._lock:
+            self._predictor.reset(state)
+            self._predicted_from = est if (state is not None or lost) else None
+            if state is None:
+                return
+            for t, w, a in self._imu:
+                if t > est.stamp_s:
+                    self._predictor.add(t, w, a)
 
     def on_reference(self, msg: Pose) -> None:
         """Keep a truth / mocap pose: the seed, then the evaluation reference (bus thread)."""
@@ -222,6 +291,7 @@ class SlamNode:
             error = float(np.linalg.norm(est.position - np.asarray(ref.position)))
             self.stats.error_m.append(error)
         pose = self.pose_of(est, error)
+        self._predict_from(est)
         deskewed = None
         if self.params.publish_deskewed and est.health.value != "lost":
             deskewed = self.deskewed_scan(scan, est)
@@ -265,13 +335,19 @@ def run(ctx: ServiceContext) -> None:
     node = SlamNode(params)
     inbox = _Inbox(params.queue_scans)
     bus = ctx.bus
-    bus.subscribe("imu", node.on_imu, Imu)
+    pose_pub = bus.publisher("pose/estimate")
+
+    def on_imu(msg: Imu) -> None:
+        predicted = node.on_imu(msg)
+        if predicted is not None:
+            pose_pub.put(predicted)
+
+    bus.subscribe("imu", on_imu, Imu)
     bus.subscribe("scan", inbox.put, Scan)
     if params.seed_from == "mocap":
         bus.subscribe("pose/mocap", node.on_reference, Pose)
     elif params.seed_from == "truth":
         bus.subscribe("pose/truth", node.on_reference, Pose)
-    pose_pub = bus.publisher("pose/estimate")
     scan_pub = bus.publisher("scan/deskewed") if params.publish_deskewed else None
     next_log = time.monotonic() + params.log_interval_s
     last_health = ""
@@ -287,7 +363,8 @@ def run(ctx: ServiceContext) -> None:
                     out = None
                 if out is not None:
                     pose, deskewed = out
-                    pose_pub.put(pose)
+                    if node.publishable(pose):
+                        pose_pub.put(pose)
                     if scan_pub is not None and deskewed is not None:
                         scan_pub.put(deskewed)
                     if pose.health != last_health:

@@ -145,3 +145,48 @@ def test_a_lost_estimate_is_no_pose_for_navigation() -> None:
     pose = decode(encode(SlamNode.pose_of(est)), Pose)
     assert pose.health == "lost" and not pose.tracking_valid
     assert pose.health_reason == "too few correspondences"
+
+
+def test_prediction_carries_the_estimate_between_scans_at_imu_rate(traffic) -> None:
+    node = SlamNode(Params(predict_rate_hz=50.0))
+    published: list[Pose] = []
+    for topic, msg in traffic:
+        if topic == "imu":
+            p = node.on_imu(msg)  # type: ignore[arg-type]
+            if p is not None:
+                published.append(p)
+        elif topic == "pose/truth":
+            node.on_reference(msg)  # type: ignore[arg-type]
+        else:
+            out = node.process(msg)  # type: ignore[arg-type]
+            if out is not None and node.publishable(out[0]):
+                published.append(out[0])
+    stamps = np.array([p.stamp for p in published])
+    assert np.all(np.diff(stamps) > 0)  # one increasing stream, whichever path made a pose
+    predicted = [p for p in published if p.error_m is None]  # scan poses carry their error
+    # 50 Hz from a 100 Hz IMU: about five per 10 Hz scan from the second scan on; one lands
+    # on the next scan's stamp, which that scan's own pose then does not repeat.
+    assert node.stats.predicted == len(predicted) >= 4 * 18
+    assert node.stats.superseded == 20 - (len(published) - len(predicted))
+    gaps = np.diff(stamps[stamps > 0.35])
+    assert gaps.max() <= 0.02 + 1e-6
+    err = [float(np.linalg.norm(np.asarray(p.position) - MOTION.position(np.array([p.stamp]))[0]))
+           for p in predicted]
+    assert max(err) < 0.06, max(err)
+    assert all(p.health in ("tracking", "degraded") and p.tracking_valid for p in predicted)
+
+
+def test_prediction_stops_at_its_horizon() -> None:
+    from scipy.spatial.transform import Rotation
+
+    from services.slam.core.imu import ImuState, PosePredictor
+
+    pred = PosePredictor(gravity_mps2=9.81, max_horizon_s=0.5)
+    assert not pred.ready and pred.add(1.0, (0, 0, 0), (0, 0, 9.81)) is None
+    pred.reset(ImuState(1.0, Rotation.identity(), np.zeros(3), np.array([1.0, 0, 0]),
+                        np.zeros(3), np.zeros(3)))
+    # Level, 1 m/s forward, pushed 2 m/s^2 forward: x = t + t^2.
+    for k in range(1, 41):
+        s = pred.add(1.0 + 0.01 * k, (0, 0, 0), (2.0, 0, 9.81))
+    assert s is not None and s.position == pytest.approx([0.4 + 0.16, 0, 0], abs=1e-3)
+    assert pred.add(1.0 + 0.6, (0, 0, 0), (2.0, 0, 9.81)) is None and not pred.ready

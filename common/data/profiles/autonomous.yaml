@@ -31,7 +31,8 @@ services:
   # The VLP-16 driver: packets from the sensor (its destination IP, port 2368), scans out in
   # the sensor frame; SLAM poses them.
   lidar: {host: onboard}
-  slam: {host: onboard}
+  # Between scans the estimate is carried forward on the autopilot's IMU (50 Hz).
+  slam: {host: onboard, params: {predict_rate_hz: 50.0}}
   mapper: {host: ground}
   explorer: {host: ground}
   global_planner: {host: ground}

@@ -53,6 +53,10 @@ services:
     params:
       seed_from: mocap
       core: {lidar_position_body_m: [0.0, 0.0, 0.1], max_range_m: 12.0}
+      # A scan's estimate is a sweep and a registration old when it arrives (0.15-0.3 s, more
+      # on a busy ground station): between scans the estimate is carried forward on the
+      # autopilot's IMU and published at 50 Hz, fresh enough for the 0.4 s stale-pose hold.
+      predict_rate_hz: 50.0
   mapper:
     host: ground
     # The lab's volume (8 x 6 x 3 m room): what the twin's LIDAR can see of the virtual scene.
@@ -70,15 +74,9 @@ services:
     # The autopilot fuses the mocap pose (PX4 EKF2 vision fusion), like on the real vehicle.
     # SLAM takes the flight controller's IMU (HIGHRES_IMU over MAVLink), as on the real
     # vehicle: the twin simulates no IMU.
-    # The estimate comes at scan rate (10 Hz), stamped at the end of its sweep, after the sweep
-    # and its registration: 0.2-0.3 s old when it arrives on a busy ground station, so the
-    # stale-pose hold waits longer than on mocap (0.4 s); the autopilot meanwhile flies on its
-    # own EKF, fusing the forwarded estimate.
     params:
       forward_pose: true
       publish_imu: true
-      pose_hold_timeout_s: 0.8
-      pose_land_timeout_s: 3.0
       takeoff_altitude_m: 1.2
       geofence_min_m: [-3.8, -2.8, -0.5]
       geofence_max_m: [3.8, 2.8, 2.6]

@@ -299,3 +299,58 @@ class ImuPropagator:
         self.state.velocity = (np.zeros(3) if velocity is None
                                else np.asarray(velocity, dtype=np.float64).reshape(3))
         self._velocity_known = velocity is not None
+
+
+class PosePredictor:
+    """The last scan's estimate carried forward on the IMU samples that came after it.
+
+    A scan's estimate is stamped at the end of its sweep and known only after registration,
+    0.1-0.3 s later; a vehicle flying on it wants a pose now.  Between scans this integrates
+    each new IMU sample from the state the last scan corrected (pose, velocity, biases), the
+    way an autopilot's EKF outputs at IMU rate, and is reset by every scan.
+
+    Parameters
+    ----------
+    gravity_mps2
+        Magnitude of gravity, m/s^2 (as the estimator's).
+    max_horizon_s
+        Predict at most this far past the last scan, s: beyond it the IMU alone is not to be
+        flown on, and :meth:`add` returns None (the vehicle's stale-pose failsafe decides).
+    """
+
+    def __init__(self, gravity_mps2: float = STANDARD_GRAVITY_MPS2,
+                 max_horizon_s: float = 1.0) -> None:
+        if not max_horizon_s > 0:
+            raise SensorError(f"max_horizon_s must be > 0, got {max_horizon_s}")
+        self.gravity_mps2 = float(gravity_mps2)
+        self.max_horizon_s = float(max_horizon_s)
+        self._prop: ImuPropagator | None = None
+        self._scan_s = -math.inf
+
+    @property
+    def ready(self) -> bool:
+        """True between a :meth:`reset` with a state and the horizon."""
+        return self._prop is not None
+
+    def reset(self, state: ImuState | None) -> None:
+        """Start again from a scan's corrected state (a copy is kept); None: nothing to
+        predict from (no IMU yet, or tracking lost)."""
+        self._prop = None if state is None else ImuPropagator(state.copy(), self.gravity_mps2)
+        self._scan_s = -math.inf if state is None else state.stamp_s
+
+    def add(self, stamp_s: float, angular_velocity_radps: npt.ArrayLike,
+            linear_acceleration_mps2: npt.ArrayLike) -> ImuState | None:
+        """Integrate one sample (body FLU, rad/s and m/s^2 specific force at ``stamp_s``) and
+        return the predicted state at it; None when not :attr:`ready`, the sample is not
+        after the current state, or it lies beyond the horizon."""
+        prop = self._prop
+        if prop is None or stamp_s <= prop.state.stamp_s:
+            return None
+        if stamp_s - self._scan_s > self.max_horizon_s:
+            self._prop = None
+            return None
+        batch = ImuBatch(np.array([stamp_s]),
+                         np.asarray(angular_velocity_radps, dtype=np.float64).reshape(1, 3),
+                         np.asarray(linear_acceleration_mps2, dtype=np.float64).reshape(1, 3))
+        prop.propagate(batch, stamp_s)
+        return prop.state

@@ -501,6 +501,14 @@ class Slam:
             return pts.copy()
         return trajectory.deskew(pts, np.asarray(times_s, dtype=np.float64), stamp_s)
 
+    def imu_state(self) -> ImuState | None:
+        """A copy of the strapdown state at the last scan, as that scan corrected it: the
+        start of :class:`~services.slam.core.imu.PosePredictor`; None without IMU samples or
+        before the velocity is known (the first scans)."""
+        if self._imu is None or not self.params.use_imu or not self._imu.velocity_known:
+            return None
+        return self._imu.state.copy()
+
     @property
     def map_points(self) -> FloatArray:
         """(P, 3) m, the local map in the world frame."""
