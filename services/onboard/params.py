@@ -57,6 +57,11 @@ class Params(BaseModel):
         True, description="ask the autopilot (MAV_CMD_SET_MESSAGE_INTERVAL, this link only) to "
         "stop IMU/attitude/altitude/global-position streams the onboard does not read"
     )
+    collision_events: bool = Field(
+        True, description="act on `event/collision` (the simulator's contact oracle: land); "
+        "false where a simulator only stands in for the sensors and the autopilot (autonomous), "
+        "whose vehicle must fly on what it senses alone"
+    )
     publish_imu: bool = Field(
         False, description="publish the autopilot's IMU (HIGHRES_IMU with ATTITUDE_QUATERNION, "
         "asked for at imu_rate_hz) on `imu`, stamped on the session clock (hil-slam, "

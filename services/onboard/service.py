@@ -207,7 +207,8 @@ class Onboard:
         self.bus.subscribe("path/local", self.on_path, Path)
         self.bus.subscribe("mission/cmd", self.on_cmd, MissionCmd)
         self.bus.subscribe("explore/status", self.on_explore, ExploreStatus)
-        self.bus.subscribe("event/collision", self.on_collision, Event)
+        if self.params.collision_events:
+            self.bus.subscribe("event/collision", self.on_collision, Event)
 
     def pose_time(self, stamp_s: float, arrived_s: float) -> float | None:
         """When a pose stamped ``stamp_s`` (session clock) was taken, on the monotonic clock.

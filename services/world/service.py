@@ -485,6 +485,20 @@ def run(ctx: Any) -> None:
     def publish(topic: str, msg: Message) -> None:
         ctx.bus.publish(topic, msg)
 
+    if mode == "sim" and getattr(ctx.profile, "clock", "sim") == "wall":
+        # Standing in for real hardware (the autonomous profile): the simulation paces at real
+        # time and its stamps move onto the wall clock every other service uses, so its truth
+        # can judge their estimate; its sensors and autopilot speak UDP and MAVLink, whose
+        # drivers stamp on arrival as they would a real VLP-16 and flight controller.
+        if float(speed) != 1.0:
+            log.warning("world: sim on a wall-clock profile paces at real time, not x%s", speed)
+        speed = 1.0
+        epoch_s = time.time()
+        log.info("world: simulation on the wall clock, t=0 at %.3f", epoch_s)
+
+        def publish(topic: str, msg: Message) -> None:
+            ctx.bus.publish(topic, msg.model_copy(update={"stamp": msg.stamp + epoch_s}))
+
     if mode == "sim":
         from services.protocols.mavlink_signing import profile_key
 
