@@ -88,6 +88,8 @@ Int8Array = _array("int8", None)
 UInt8Array = _array("uint8", None)
 Float32Array = _array("float32", None)
 Float64Array = _array("float64", None)
+#: Timed poses, rows ``[t, x, y, z, qx, qy, qz, qw]`` (s, m, unit quaternion).
+PoseRows = _array("float64", None, 8)
 
 
 def _finite(v: float, name: str = "value") -> float:
@@ -254,6 +256,11 @@ class Scan(Message):
     A point whose range is >= ``max_range_m`` marks a ray with no return: consumers clear free
     space along it up to their own range limit and mark nothing occupied (OctoMap semantics).
     ``rings`` (N,) uint8 optional: laser channel of each point.
+    ``sensor_track`` (K, 8) float64 optional: the sensor poses (sensor -> world, ENU) the
+    simulator cast the sweep from, rows ``[t_s, x, y, z, qx, qy, qz, qw]`` on the session clock,
+    interpolated between rows; a real sensor's driver leaves it ``None``.  It is the sweep's
+    whole input besides the seed: ``flexhil replay --resimulate`` re-casts a HIL scan bit for
+    bit from it where the recording lost one of the poses the twin used.
     """
 
     points: Points3f
@@ -265,6 +272,7 @@ class Scan(Message):
     sensor_angular_velocity_radps: Vec3 | None = None
     rings: UInt8Array | None = None
     seq: int = 0
+    sensor_track: PoseRows | None = None
 
     @field_validator("times_s", "rings")
     @classmethod

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -36,27 +37,41 @@ log = logging.getLogger(__name__)
 MAP_SAVED = "event/map_saved"
 
 
-def rebuild(records: Iterable[Any], params: BaseModel, out_dir: Path) -> dict[str, Any]:
-    """Rebuild ``out_dir/map.bt`` from the recorded scans with the run's mapper ``params``.
+@dataclass(frozen=True)
+class LiveWindow:
+    """Which recorded scans the live map held: the ``target`` after the first ``skip``.
+
+    Attributes
+    ----------
+    skip
+        Recorded scans published before the live mapper subscribed.
+    target
+        Scans the saved map held (from ``source``).
+    source
+        Where ``target`` comes from: ``event/map_saved``, the last ``map/update``, or every
+        recorded scan.
+    scans_recorded
+        Scan records in the file.
+    undecodable
+        ``map/update`` and ``event/map_saved`` records that did not decode.
+    """
+
+    skip: int
+    target: int
+    source: str
+    scans_recorded: int
+    undecodable: int = 0
+
+
+def live_window(records: Iterable[Any]) -> LiveWindow:
+    """Find the window of the recorded scans the live map held (no scan is decoded).
 
     Parameters
     ----------
     records
-        The recording in reception order, iterable twice (a first pass finds the window, the
-        second inserts it, so a long flight's scans are never all in memory); items have
-        ``topic``, ``log_time_s`` and ``message()``.
-    params
-        The mapper parameters of the recorded run (persistence is ignored: no bus, no disk
-        besides ``map.bt``).
-    out_dir
-        Directory for ``map.bt``.
-
-    Returns
-    -------
-    dict
-        ``map_bt`` path, scans recorded/skipped/inserted, the target count and its source.
+        The recording in reception order; items have ``topic``, ``log_time_s`` and
+        ``message()``.
     """
-    p = params if isinstance(params, Params) else Params.model_validate(params.model_dump())
     scan_times: list[float] = []
     first_update: tuple[float, int] | None = None
     last_update_count: int | None = None
@@ -66,7 +81,7 @@ def rebuild(records: Iterable[Any], params: BaseModel, out_dir: Path) -> dict[st
         if rec.topic not in ("scan", "map/update", MAP_SAVED):
             continue
         if rec.topic == "scan":
-            scan_times.append(rec.log_time_s)  # decoded in the second pass
+            scan_times.append(rec.log_time_s)
             continue
         try:
             msg = rec.message()
@@ -90,42 +105,153 @@ def rebuild(records: Iterable[Any], params: BaseModel, out_dir: Path) -> dict[st
         target, source = last_update_count, "last map/update"
     else:
         target, source = len(scan_times) - skip, "every recorded scan"
-    mapper = Mapper(p, data_dir=None)
-    index = -1
+    return LiveWindow(skip, target, source, len(scan_times), bad)
+
+
+class MapRebuild:
+    """The live map rebuilt scan by scan: offer every recorded scan in order.
+
+    Parameters
+    ----------
+    params
+        The mapper parameters of the recorded run (persistence is ignored).
+    window
+        The recorded scans to insert (:func:`live_window`); ``None``: every scan offered.
+    """
+
+    def __init__(self, params: BaseModel, window: LiveWindow | None = None) -> None:
+        p = params if isinstance(params, Params) else Params.model_validate(params.model_dump())
+        self.window = window
+        self.mapper = Mapper(p, data_dir=None)
+        self.offered = 0
+        self.undecodable = 0
+        #: Stamps (s) of the first and last scan inserted.
+        self.first_stamp_s: float | None = None
+        self.last_stamp_s: float | None = None
+
+    def wants(self) -> bool:
+        """Whether the next offered scan would be inserted (after the skip, before the end)."""
+        w = self.window
+        return w is None or (self.offered >= w.skip and self.mapper.scans_inserted < w.target)
+
+    def offer(self, scan: Scan | None) -> bool:
+        """The next recorded scan (``None``: one that did not decode); ``True`` if inserted."""
+        wanted = self.wants()
+        self.offered += 1
+        if scan is None:
+            self.undecodable += wanted
+            return False
+        if not wanted:
+            return False
+        before = self.mapper.scans_inserted
+        self.mapper.handle_scan(scan)
+        if self.mapper.scans_inserted == before:
+            return False
+        self.first_stamp_s = scan.stamp if self.first_stamp_s is None else self.first_stamp_s
+        self.last_stamp_s = scan.stamp
+        return True
+
+    def done(self) -> bool:
+        """The window is full: no later scan would be inserted."""
+        w = self.window
+        return w is not None and self.mapper.scans_inserted >= w.target
+
+    def write(self, out_dir: Path) -> dict[str, Any]:
+        """Write ``out_dir/map.bt``; returns its path, the counts and the map's size."""
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        bt_path = out_dir / "map.bt"
+        m = self.mapper
+        bt_path.write_bytes(m.snapshot_message(0.0, include_free=False).bt)
+        return {"map_bt": str(bt_path), "scans_inserted": m.scans_inserted,
+                "rejected": dict(m.rejected), "known_cells": m.map.known_count(),
+                "occupied_cells": m.map.occupied_count()}
+
+
+def rebuild(records: Iterable[Any], params: BaseModel, out_dir: Path,
+            resensed: Iterable[Scan] | None = None) -> dict[str, Any]:
+    """Rebuild ``out_dir/map.bt`` from the recorded scans with the run's mapper ``params``.
+
+    Parameters
+    ----------
+    records
+        The recording in reception order, iterable twice (a first pass finds the window, the
+        second inserts it, so a long flight's scans are never all in memory); items have
+        ``topic``, ``log_time_s`` and ``message()``.
+    params
+        The mapper parameters of the recorded run (persistence is ignored: no bus, no disk
+        besides ``map.bt``).
+    out_dir
+        Directory for ``map.bt``.
+    resensed
+        Scans of the same flight sensed again with another LIDAR or in another scene
+        (``flexhil replay --resimulate --sensor``), in stamp order: instead of the recorded
+        scans, those whose stamps lie within the span of the ones the live map held.
+
+    Returns
+    -------
+    dict
+        ``map_bt`` path, scans recorded/skipped/inserted, the target count and its source.
+    """
+    window = live_window(records)
+    if resensed is not None:
+        return _rebuild_resensed(records, window, params, out_dir, resensed)
+    build = MapRebuild(params, window)
     for rec in records:
         if rec.topic != "scan":
             continue
-        index += 1
-        if index < skip:
-            continue
-        if mapper.scans_inserted >= target:
+        if build.done():
             break
-        try:
-            scan = rec.message()
-        except DecodeError as exc:
-            bad += 1
-            log.warning("skipped a recorded scan: %s", exc)
-            continue
-        if isinstance(scan, Scan):
-            mapper.handle_scan(scan)
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    bt_path = out_dir / "map.bt"
-    bt_path.write_bytes(mapper.snapshot_message(0.0, include_free=False).bt)
+        scan: Scan | None = None
+        if build.wants():
+            try:
+                msg = rec.message()
+                scan = msg if isinstance(msg, Scan) else None
+            except DecodeError as exc:
+                log.warning("skipped a recorded scan: %s", exc)
+        build.offer(scan)
+    written = build.write(out_dir)
     result = {
-        "map_bt": str(bt_path),
-        "scans_recorded": len(scan_times),
-        "scans_skipped_before_subscription": skip,
-        "scans_inserted": mapper.scans_inserted,
-        "scans_target": target,
-        "target_from": source,
-        "rejected": dict(mapper.rejected),
-        "undecodable": bad,
-        "consistent": mapper.scans_inserted == target,
-        "known_cells": mapper.map.known_count(),
-        "occupied_cells": mapper.map.occupied_count(),
+        "map_bt": written["map_bt"],
+        "scans_recorded": window.scans_recorded,
+        "scans_skipped_before_subscription": window.skip,
+        "scans_inserted": written["scans_inserted"],
+        "scans_target": window.target,
+        "target_from": window.source,
+        "rejected": written["rejected"],
+        "undecodable": window.undecodable + build.undecodable,
+        "consistent": written["scans_inserted"] == window.target,
+        "known_cells": written["known_cells"],
+        "occupied_cells": written["occupied_cells"],
     }
     if not result["consistent"]:
         log.warning("the recording holds %d usable scans after the first %d, the live map had "
-                    "%d: the rebuilt map cannot equal it", mapper.scans_inserted, skip, target)
+                    "%d: the rebuilt map cannot equal it", written["scans_inserted"],
+                    window.skip, window.target)
     return result
+
+
+def _rebuild_resensed(records: Iterable[Any], window: LiveWindow, params: BaseModel,
+                      out_dir: Path, resensed: Iterable[Scan]) -> dict[str, Any]:
+    """The map of ``resensed`` over the span of stamps the live map's scans covered."""
+    stamps = [rec.publish_time_s for rec in records if rec.topic == "scan"]
+    inside = stamps[window.skip:window.skip + window.target]
+    # publish_time_s is the stamp rounded to the nanosecond: widen the span by that.
+    span = (min(inside) - 1e-6, max(inside) + 1e-6) if inside else None
+    build = MapRebuild(params, None)
+    offered = 0
+    for scan in resensed:
+        if span is not None and span[0] <= scan.stamp <= span[1]:
+            offered += 1
+            build.offer(scan)
+    written = build.write(out_dir)
+    return {
+        "map_bt": written["map_bt"],
+        "scans_recorded": window.scans_recorded,
+        "window_s": list(span) if span is not None else None,
+        "scans_offered": offered,
+        "scans_inserted": written["scans_inserted"],
+        "rejected": written["rejected"],
+        "known_cells": written["known_cells"],
+        "occupied_cells": written["occupied_cells"],
+    }

@@ -454,7 +454,16 @@ def replay(
     only: Annotated[str | None, typer.Option(
         "--only", help="re-run this service offline, without a bus (e.g. mapper)")] = None,
     out: Annotated[Path | None, typer.Option(
-        "--out", help="with --only: directory for what the service writes")] = None,
+        "--out", help="with --only or --resimulate: directory for what is written")] = None,
+    resimulate: Annotated[bool, typer.Option(
+        "--resimulate", help="HIL recording: cast the scans again from the recorded poses "
+        "(same scene, seed and LIDAR unless --scene/--sensor) and rebuild the map, offline; "
+        "writes DIR/flight.mcap, DIR/map.bt, DIR/resimulation.json")] = False,
+    scene: Annotated[str | None, typer.Option(
+        "--scene", help="with --resimulate: another scene (preset or file)")] = None,
+    sensor: Annotated[str | None, typer.Option(
+        "--sensor", help="with --resimulate: another LIDAR model (vlp16, hokuyo-slipring, "
+        "generic)")] = None,
     skip: Annotated[list[str] | None, typer.Option(
         "--skip", help="topic not to publish (repeatable), e.g. one a live service produces")]
         = None,
@@ -478,6 +487,18 @@ def replay(
         if reader.info.truncated or not reader.info.finished:
             console.print(f"[yellow]{file} was not finished (a cut run): replaying what it "
                           "holds[/]")
+        if resimulate:
+            if out is None or only is not None:
+                fail("--resimulate needs --out DIR (and no --only)", 2)
+                return
+            result = _resimulate(reader, out, scene, sensor)
+            console.print_json(json.dumps(result))
+            if not result.get("identical", True):
+                raise typer.Exit(1)
+            return
+        if scene is not None or sensor is not None:
+            fail("--scene and --sensor go with --resimulate", 2)
+            return
         if only is not None:
             if out is None:
                 fail("--only needs --out DIR", 2)
@@ -512,6 +533,27 @@ def replay(
         fail(str(exc), 1)
         return
     console.print_json(json.dumps(result))
+
+
+def _resimulate(reader: object, out: Path, scene: str | None, sensor: str | None) -> dict:
+    """``replay --resimulate`` with a progress bar over the flight's seconds."""
+    from services.supervisor.replay import resimulate_offline
+
+    bar = Progress(TextColumn("[bold]re-simulating"), BarColumn(),
+                   TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=console,
+                   disable=not console.is_terminal)
+    task = bar.add_task("resim", total=1.0, info="")
+    t0 = time.monotonic()
+
+    def _progress(done_s: float, total_s: float) -> None:
+        wall = time.monotonic() - t0
+        bar.update(task, total=max(total_s, 1e-9), completed=done_s,
+                   info=f"{done_s:6.1f} / {total_s:.1f} s flight, "
+                        f"{done_s / wall if wall > 0 else 0.0:4.1f}x real time")
+
+    with bar:
+        return resimulate_offline(reader, out, scene=scene, sensor=sensor,  # type: ignore[arg-type]
+                                  progress=_progress)
 
 
 # ---------------------------------------------------------------------------- evaluate

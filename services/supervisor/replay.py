@@ -9,10 +9,16 @@ wall-clock run (no ticks recorded), ticks made from the messages' stamps, so ser
 Offline (``--only NAME``), the service's own replay function, named by its spec
 (:attr:`common.spec.ServiceSpec.replay`), gets the records and the parameters the recorded
 run resolved; no bus is opened.
+
+``--resimulate`` chains two of them on a HIL recording: the world's
+(:func:`services.world.resim.resimulate`) casts the scans again from the recorded poses into
+``DIR/flight.mcap``, then the mapper's rebuilds ``DIR/map.bt`` from those scans; the result
+(``DIR/resimulation.json``) compares both with the recorded ones.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import threading
 import time
@@ -21,11 +27,13 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from common.bus import Bus
-from common.errors import ConfigError, DecodeError
-from common.messages import Clock
+from common.errors import ConfigError, DecodeError, MapError
+from common.messages import Clock, Message, Scan
 from services.registry import REGISTRY
-from services.supervisor.flight import FlightReader, Record
+from services.supervisor.flight import FORMAT_VERSION, FlightReader, FlightWriter, Record
 
 log = logging.getLogger(__name__)
 
@@ -123,3 +131,133 @@ def replay_offline(reader: FlightReader, service: str, out_dir: Path) -> dict[st
     params = spec.params.model_validate(recorded.get("params", {}))
     result = fn(_Records(reader), params, Path(out_dir))
     return {"service": service, **result}
+
+
+# ---------------------------------------------------------------------------- resimulation
+
+
+class _Substituted:
+    """The recording with each scan record replaced by the next scan of ``scans_file``."""
+
+    def __init__(self, reader: FlightReader, scans_file: FlightReader) -> None:
+        self.reader = reader
+        self.scans_file = scans_file
+
+    def __iter__(self) -> Iterator[Record]:
+        mine = (r for r in self.scans_file.records() if r.topic == "scan")
+        for rec in self.reader.records():
+            if rec.topic != "scan":
+                yield rec
+                continue
+            sub = next(mine, None)
+            if sub is None:
+                return
+            yield sub
+
+
+def _scans_of(reader: FlightReader) -> Iterator[Scan]:
+    for rec in reader.records():
+        if rec.topic == "scan":
+            msg = rec.message()
+            if isinstance(msg, Scan):
+                yield msg
+
+
+def compare_maps(a: Path, b: Path) -> dict[str, Any]:
+    """Two ``.bt`` files cell for cell: equal, known and occupied cells of each, and the
+    Jaccard index of their occupied cells."""
+    from services.occupancy import bt
+
+    res_a, keys_a, occ_a = bt.decode(Path(a).read_bytes())
+    res_b, keys_b, occ_b = bt.decode(Path(b).read_bytes())
+    oa, ob = np.lexsort(keys_a.T), np.lexsort(keys_b.T)
+    equal = bool(res_a == res_b and np.array_equal(keys_a[oa], keys_b[ob])
+                 and np.array_equal(occ_a[oa], occ_b[ob]))
+    set_a = {tuple(k) for k in keys_a[occ_a].tolist()}
+    set_b = {tuple(k) for k in keys_b[occ_b].tolist()}
+    union = len(set_a | set_b)
+    return {"equal": equal, "known_cells": [len(keys_a), len(keys_b)],
+            "occupied_cells": [len(set_a), len(set_b)],
+            "occupied_jaccard": round(len(set_a & set_b) / union, 4) if union else 1.0}
+
+
+def resimulate_offline(reader: FlightReader, out_dir: Path, scene: str | None = None,
+                       sensor: str | None = None,
+                       progress: Callable[[float, float], None] | None = None
+                       ) -> dict[str, Any]:
+    """Re-simulate a HIL recording's scans and rebuild its map into ``out_dir``.
+
+    Writes ``out_dir/flight.mcap`` (the poses fed to the twin, the re-cast scans, the twin's
+    collision events; the profile as re-simulated in its metadata), ``out_dir/map.bt`` (when
+    the recorded run had a mapper) and ``out_dir/resimulation.json`` (the returned dict).
+
+    Parameters
+    ----------
+    reader
+        A recording of a HIL run (world in twin mode).
+    out_dir
+        Output directory.
+    scene, sensor
+        Another scene or LIDAR model (see :func:`services.world.resim.resim_params`).
+    progress
+        ``progress(done_s, total_s)`` after each sweep, flight seconds.
+
+    Raises
+    ------
+    ConfigError
+        Not a HIL recording, no recorded world parameters, bad scene or sensor.
+    """
+    profile = reader.info.profile
+    services = profile.get("services", {})
+    if "world" not in services:
+        raise ConfigError(f"{reader.path}: the recorded profile has no world service")
+    world = REGISTRY.get("world")
+    assert world.params is not None
+    wparams = world.params.model_validate(services["world"].get("params", {}))
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    vehicle = reader.info.metadata.get("flexhil", {}).get("vehicle", "uav1")
+    meta = {"flexhil": {"format": FORMAT_VERSION, "vehicle": vehicle,
+                        "resimulated_from": str(reader.path)}}
+    mcap = out_dir / "flight.mcap"
+    writer = FlightWriter(mcap, vehicle, meta)
+    from_world = world.load_replay()
+
+    def emit(topic: str, msg: Message, log_time_s: float) -> None:
+        writer.write(topic, msg, log_time_s)
+
+    try:
+        result = from_world(_Records(reader), wparams, out_dir, scene=scene, sensor=sensor,
+                            emit=emit, progress=progress, profile=profile)
+        # The profile as re-simulated: the world's parameters with --scene / --sensor applied.
+        prof_out = json.loads(json.dumps(profile))
+        prof_out["services"]["world"]["params"] = result.pop("world_params")
+        writer.add_metadata("profile", {"name": str(profile.get("name", "")),
+                                        "json": json.dumps(prof_out)})
+    finally:
+        writer.close()
+    result = {"source": str(reader.path), **result, "flight_mcap": str(mcap)}
+    if "mapper" in services:
+        mapper = REGISTRY.get("mapper")
+        assert mapper.params is not None
+        mparams = mapper.params.model_validate(services["mapper"].get("params", {}))
+        rebuild = mapper.load_replay()
+        resimulated = FlightReader(mcap)
+        if result["mode"] == "reproduce":
+            # Each recorded scan's place taken by its re-cast twin: the same window as live.
+            m = rebuild(_Substituted(reader, resimulated), mparams, out_dir)
+        else:
+            m = rebuild(_Records(reader), mparams, out_dir, resensed=_scans_of(resimulated))
+        original = reader.path.parent / "map.bt"
+        if original.is_file():
+            try:
+                m["vs_recorded_map"] = {"path": str(original),
+                                        **compare_maps(original, Path(m["map_bt"]))}
+            except MapError as exc:
+                m["vs_recorded_map"] = {"path": str(original), "error": str(exc)}
+        result["map"] = m
+        if result["mode"] == "reproduce":
+            result["identical"] = bool(result["identical"] and m.get("consistent", True)
+                                       and m.get("vs_recorded_map", {}).get("equal", True))
+    (out_dir / "resimulation.json").write_text(json.dumps(result, indent=2))
+    return result

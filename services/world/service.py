@@ -122,7 +122,8 @@ class ScanWorker:
                            sensor_pose=Transform(position=tuple(sw.position),
                                                  orientation=tuple(sw.orientation)),
                            sensor_velocity_mps=tuple(sw.velocity_mps),
-                           sensor_angular_velocity_radps=tuple(sw.angular_velocity_radps))
+                           sensor_angular_velocity_radps=tuple(sw.angular_velocity_radps),
+                           sensor_track=track.rows())
                 self.seq += 1
                 try:
                     self.publish("scan", msg)
@@ -440,15 +441,37 @@ class Twin:
     def scan_once(self, stop: threading.Event) -> bool:
         """Scan at the latest fresh pose; ``False`` when there is none."""
         with self._lock:
-            pose, age = self._pose, time.monotonic() - self._pose_wall
-        if pose is None or self.worker is None or age > self.params.twin.pose_timeout_s:
+            age = time.monotonic() - self._pose_wall
+        if age > self.params.twin.pose_timeout_s:
             return False
-        period = 1.0 / self.scan_rate_hz
-        with self._lock:
-            track = self.history.track(pose.stamp - period, pose.stamp)
+        return self.scan_latest(stop)
+
+    def scan_latest(self, stop: threading.Event) -> bool:
+        """Queue the sweep ending at the latest pose's stamp, however old it is.
+
+        What a scan is cast from depends only on the poses received so far, never on the wall
+        clock: the sweep ends at the latest pose's stamp and covers the poses of the history
+        over one period before it.  :mod:`services.world.resim` calls this offline with the
+        recorded poses to reproduce the live scans.  ``False`` when there is no pose yet.
+        """
+        latest = self.latest_track()
+        if latest is None or self.worker is None:
+            return False
         # Where the pose stream is sparser than the sweep, the twin holds its last pose.
-        self.worker.submit(pose.stamp, track, stop)
+        self.worker.submit(*latest, stop)
         return True
+
+    def latest_track(self) -> tuple[float, PoseTrack] | None:
+        """The next sweep's input: its end (the latest pose's stamp, s) and the sensor poses
+        over one period before it; ``None`` before the first pose."""
+        period = 1.0 / self.scan_rate_hz
+        # Pose and track under one lock: a pose arriving in between would otherwise put a
+        # sample after the stamp into the track.
+        with self._lock:
+            pose = self._pose
+            if pose is None:
+                return None
+            return pose.stamp, self.history.track(pose.stamp - period, pose.stamp)
 
     def close(self) -> None:
         if self.worker is not None:

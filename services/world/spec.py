@@ -16,4 +16,7 @@ SPEC = ServiceSpec(
     publishes=("clock", "pose/truth", "imu", "scan", "event/collision"),
     subscribes=POSES,
     hosts=("ground",),
+    # HIL recordings only: the scans re-cast from the recorded poses (flexhil replay
+    # --resimulate, which also rebuilds the map from them).
+    replay="services.world.resim:resimulate",
 )

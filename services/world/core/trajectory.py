@@ -56,7 +56,24 @@ class PoseTrack:
             raise SensorError("pose track orientations are not unit quaternions")
         object.__setattr__(self, "stamps_s", s)
         object.__setattr__(self, "positions", p)
-        object.__setattr__(self, "orientations", q / n[:, None])
+        # Rows already unit to rounding are kept as they are: normalising them again could
+        # move a last bit, and a track rebuilt from a scan's sensor_track must equal the one
+        # the sweep was cast from.
+        off = np.abs(n - 1.0) > 1e-12
+        object.__setattr__(self, "orientations",
+                           np.where(off[:, None], q / n[:, None], q) if off.any() else q)
+
+    @classmethod
+    def from_rows(cls, rows: npt.ArrayLike) -> PoseTrack:
+        """The track of (K, 8) rows ``[t, x, y, z, qx, qy, qz, qw]`` (:meth:`rows`)."""
+        r = np.asarray(rows, dtype=np.float64)
+        if r.ndim != 2 or r.shape[1] != 8:
+            raise SensorError(f"pose track rows must be (K, 8), got {r.shape}")
+        return cls(r[:, 0].copy(), r[:, 1:4].copy(), r[:, 4:8].copy())
+
+    def rows(self) -> FloatArray:
+        """(K, 8) rows ``[t, x, y, z, qx, qy, qz, qw]``: what :meth:`from_rows` rebuilds."""
+        return np.column_stack([self.stamps_s, self.positions, self.orientations])
 
     @classmethod
     def still(cls, stamp_s: float, position: npt.ArrayLike, orientation: npt.ArrayLike
