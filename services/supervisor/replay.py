@@ -137,7 +137,8 @@ def replay_offline(reader: FlightReader, service: str, out_dir: Path) -> dict[st
 
 
 class _Substituted:
-    """The recording with each scan record replaced by the next scan of ``scans_file``."""
+    """The recording with each scan replaced by the next scan of ``scans_file`` (its data, the
+    recorded scan's reception time)."""
 
     def __init__(self, reader: FlightReader, scans_file: FlightReader) -> None:
         self.reader = reader
@@ -152,7 +153,9 @@ class _Substituted:
             sub = next(mine, None)
             if sub is None:
                 return
-            yield sub
+            # At the recorded scan's reception time: the live window is found by those.
+            yield Record(rec.topic, rec.log_time_s, sub.publish_time_s, sub.data,
+                         sub.type_name, rec.sequence)
 
 
 def _scans_of(reader: FlightReader) -> Iterator[Scan]:
