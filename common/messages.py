@@ -310,7 +310,12 @@ class MapUpdate(Message):
 
 
 class MapSnapshot(Message):
-    """Reply to a ``get`` on ``map``: the whole map as OctoMap ``.bt`` bytes plus voxel arrays."""
+    """Reply to a ``get`` on ``map``: the whole map as OctoMap ``.bt`` bytes plus voxel arrays.
+
+    ``first_scan_stamp`` / ``last_scan_stamp`` (s, session clock): stamps of the first and the
+    latest scan the map holds (``None``: none yet, or a map resumed from disk whose first scan
+    is not known), so a recording's replay finds exactly the scans of the snapshot.
+    """
 
     resolution_m: FiniteFloat = Field(gt=0.0)
     bt: bytes = b""
@@ -318,6 +323,8 @@ class MapSnapshot(Message):
     free: Points3f | None = None
     seq: int = 0
     scans_inserted: int = 0
+    first_scan_stamp: FiniteFloat | None = None
+    last_scan_stamp: FiniteFloat | None = None
 
 
 class Goal(Message):

@@ -62,6 +62,9 @@ class Mapper:
         self.map = make_map(params)
         self.lock = self.map.lock
         self.scans_inserted = 0
+        #: Stamps of the first and latest scan inserted (first: only into an empty map).
+        self.first_scan_stamp: float | None = None
+        self.last_scan_stamp: float | None = None
         self.seq = 0
         self.token = 0
         self.rejected: Counter[str] = Counter()
@@ -246,6 +249,9 @@ class Mapper:
         with self.lock:
             self.map.insert_scan(pts, origin, self._max_range(scan))
             self.scans_inserted += 1
+            if self.scans_inserted == 1:
+                self.first_scan_stamp = scan.stamp
+            self.last_scan_stamp = scan.stamp
         self.insert_ms_last = 1e3 * (time.perf_counter() - t0)
 
     def handle_scan(self, scan: Scan) -> bool:
@@ -306,12 +312,14 @@ class Mapper:
         with self.lock:
             keys, vals = self.map.to_arrays()
             seq, n = self.seq, self.scans_inserted
+            first, last = self.first_scan_stamp, self.last_scan_stamp
         res = self.map.resolution
         occ = vals >= logodds(self.params.occupancy_threshold)
         centres = ((keys.astype(np.float64) - KEY_OFFSET + 0.5) * res).astype(np.float32)
         return MapSnapshot(stamp=stamp, resolution_m=res, bt=bt_encode(keys, occ, res),
                            occupied=centres[occ], free=centres[~occ] if free else None,
-                           seq=seq, scans_inserted=n)
+                           seq=seq, scans_inserted=n, first_scan_stamp=first,
+                           last_scan_stamp=last)
 
     def snapshot(self) -> bool:
         """Write the snapshot to disk now; False if the disk refused (see :meth:`maintain`).

@@ -10,6 +10,12 @@ recording, so the rebuild inserts exactly the scans the live map held:
 - end: ``event/map_saved`` (the supervisor, when it saved the run's ``map.bt``) carries the
   snapshot's ``scans_inserted`` N; without it, the last ``map/update``'s count.
 
+Reception order at the recorder is not the mapper's: under load a big scan published before
+the mapper subscribed can reach the recorder after the small first ``map/update`` (a hil run
+on a loaded machine: 12 skipped where 10 were right, and a map that differed).  So
+``event/map_saved`` also carries the stamps of the first and the latest scan the snapshot
+holds, and where it does the window is the recorded scans between those two stamps.
+
 Scans go through :meth:`Mapper.handle_scan`, with the same validation as live (a rejected scan
 is not counted by either), so N inserted scans in the same order give the same map cell for
 cell.  What this cannot repair: scans the live mapper dropped from its inbox under load (its log
@@ -54,6 +60,8 @@ class LiveWindow:
         Scan records in the file.
     undecodable
         ``map/update`` and ``event/map_saved`` records that did not decode.
+    last
+        Index of the last recorded scan the map held, when the stamps say it.
     """
 
     skip: int
@@ -61,6 +69,8 @@ class LiveWindow:
     source: str
     scans_recorded: int
     undecodable: int = 0
+    #: Index of the last recorded scan inside the window (None: up to ``target`` inserted).
+    last: int | None = None
 
 
 def live_window(records: Iterable[Any]) -> LiveWindow:
@@ -73,15 +83,18 @@ def live_window(records: Iterable[Any]) -> LiveWindow:
         ``message()``.
     """
     scan_times: list[float] = []
+    scan_stamps: list[float] = []
     first_update: tuple[float, int] | None = None
     last_update_count: int | None = None
     saved: int | None = None
+    span: tuple[float, float] | None = None
     bad = 0
     for rec in records:
         if rec.topic not in ("scan", "map/update", MAP_SAVED):
             continue
         if rec.topic == "scan":
             scan_times.append(rec.log_time_s)
+            scan_stamps.append(rec.publish_time_s)
             continue
         try:
             msg = rec.message()
@@ -95,6 +108,13 @@ def live_window(records: Iterable[Any]) -> LiveWindow:
             last_update_count = msg.scans_inserted
         elif isinstance(msg, Event):
             saved = int(msg.data.get("scans_inserted", 0))
+            a, b = msg.data.get("first_scan_stamp"), msg.data.get("last_scan_stamp")
+            span = (float(a), float(b)) if a is not None and b is not None else None
+    if saved is not None and span is not None:
+        found = _stamp_window(scan_stamps, *span)
+        if found is not None:
+            return LiveWindow(found[0], saved, MAP_SAVED + " stamps", len(scan_times), bad,
+                              found[1])
     skip = 0
     if first_update is not None:
         t0, k0 = first_update
@@ -106,6 +126,22 @@ def live_window(records: Iterable[Any]) -> LiveWindow:
     else:
         target, source = len(scan_times) - skip, "every recorded scan"
     return LiveWindow(skip, target, source, len(scan_times), bad)
+
+
+def _stamp_window(stamps: list[float], first: float, last: float) -> tuple[int, int] | None:
+    """Indexes of the first scan stamped ``first`` and of the next one stamped ``last``
+    (``publish_time_s`` is the stamp rounded to the ns: matched to a microsecond)."""
+    tol = 1e-6
+    start = next((i for i, t in enumerate(stamps) if abs(t - first) <= tol), None)
+    if start is None:
+        return None
+    end = next((i for i in range(start, len(stamps)) if abs(stamps[i] - last) <= tol), None)
+    if end is None:
+        return None
+    # Two scans cast at one pose share a stamp: the window ends after the last of them.
+    while end + 1 < len(stamps) and abs(stamps[end + 1] - last) <= tol:
+        end += 1
+    return start, end
 
 
 class MapRebuild:
@@ -132,7 +168,8 @@ class MapRebuild:
     def wants(self) -> bool:
         """Whether the next offered scan would be inserted (after the skip, before the end)."""
         w = self.window
-        return w is None or (self.offered >= w.skip and self.mapper.scans_inserted < w.target)
+        return w is None or (self.offered >= w.skip and self.mapper.scans_inserted < w.target
+                             and (w.last is None or self.offered <= w.last))
 
     def offer(self, scan: Scan | None) -> bool:
         """The next recorded scan (``None``: one that did not decode); ``True`` if inserted."""
@@ -154,7 +191,8 @@ class MapRebuild:
     def done(self) -> bool:
         """The window is full: no later scan would be inserted."""
         w = self.window
-        return w is not None and self.mapper.scans_inserted >= w.target
+        return w is not None and (self.mapper.scans_inserted >= w.target
+                                  or (w.last is not None and self.offered > w.last))
 
     def write(self, out_dir: Path) -> dict[str, Any]:
         """Write ``out_dir/map.bt``; returns its path, the counts and the map's size."""
@@ -235,7 +273,8 @@ def _rebuild_resensed(records: Iterable[Any], window: LiveWindow, params: BaseMo
                       out_dir: Path, resensed: Iterable[Scan]) -> dict[str, Any]:
     """The map of ``resensed`` over the span of stamps the live map's scans covered."""
     stamps = [rec.publish_time_s for rec in records if rec.topic == "scan"]
-    inside = stamps[window.skip:window.skip + window.target]
+    end = window.last + 1 if window.last is not None else window.skip + window.target
+    inside = stamps[window.skip:end]
     # publish_time_s is the stamp rounded to the nanosecond: widen the span by that.
     span = (min(inside) - 1e-6, max(inside) + 1e-6) if inside else None
     build = MapRebuild(params, None)

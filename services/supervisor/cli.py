@@ -8,7 +8,7 @@ import socket
 import time
 from contextlib import nullcontext as _nullcontext
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Console
@@ -22,6 +22,9 @@ from common.runtime import install_stop_signals, setup_logging
 from services.supervisor.mission import MissionResult, run_mission
 from services.supervisor.recorder import Recorder
 from services.supervisor.supervisor import Supervisor, run_dir_for
+
+if TYPE_CHECKING:
+    from services.supervisor.flight import FlightReader
 
 console = Console(soft_wrap=True)
 
@@ -535,7 +538,8 @@ def replay(
     console.print_json(json.dumps(result))
 
 
-def _resimulate(reader: object, out: Path, scene: str | None, sensor: str | None) -> dict:
+def _resimulate(reader: FlightReader, out: Path, scene: str | None, sensor: str | None
+                ) -> dict[str, object]:
     """``replay --resimulate`` with a progress bar over the flight's seconds."""
     from services.supervisor.replay import resimulate_offline
 
@@ -552,8 +556,7 @@ def _resimulate(reader: object, out: Path, scene: str | None, sensor: str | None
                         f"{done_s / wall if wall > 0 else 0.0:4.1f}x real time")
 
     with bar:
-        return resimulate_offline(reader, out, scene=scene, sensor=sensor,  # type: ignore[arg-type]
-                                  progress=_progress)
+        return resimulate_offline(reader, out, scene=scene, sensor=sensor, progress=_progress)
 
 
 # ---------------------------------------------------------------------------- evaluate

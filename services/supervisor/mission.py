@@ -114,9 +114,12 @@ def run_mission(
         if snap is not None and sup.bus is not None:
             # Tells a replay which of the recorded scans the saved map.bt holds
             # (services/mapper/replay.py).
+            span = {k: v for k, v in (("first_scan_stamp", snap.first_scan_stamp),
+                                      ("last_scan_stamp", snap.last_scan_stamp))
+                    if v is not None}
             sup.bus.publish("event/map_saved", Event(
                 stamp=snap.stamp, kind="map_saved", detail=str(run_dir / "map.bt"),
-                data={"scans_inserted": snap.scans_inserted, "seq": snap.seq}))
+                data={"scans_inserted": snap.scans_inserted, "seq": snap.seq, **span}))
         coverage, cov_detail = ground_truth_coverage(sup.profile, snap)
         summary = rec.write(
             extra={"outcome": outcome, "profile": sup.profile.name,

@@ -239,3 +239,63 @@ def test_resimulate_refuses_a_sim_recording(tmp_path: Path) -> None:
     writer.close()
     res, _ = _replay(str(path), "--resimulate", "--out", str(tmp_path / "out"))
     assert res.returncode == 2 and "not a HIL recording" in res.stdout + res.stderr
+
+
+# --------------------------------------------------------------------------- a real HIL flight
+
+
+def _fly_hil(run: Path) -> subprocess.CompletedProcess[str]:
+    """A short ``flexhil up --profile hil`` mission through the lab stand-in (security off:
+    the session's FLEXHIL_SECURITY__MODE), recorded to ``run/flight.mcap``."""
+    from tests_support import free_port  # type: ignore[import-not-found]
+
+    bind, remote, cmd = free_port("udp"), free_port("udp"), free_port("udp")
+    links = (f"[{{bind_host: 127.0.0.1, bind_port: {bind}, remote_host: 127.0.0.1, "
+             f"remote_port: {remote}, name: onboard}}]")
+    sets = [f"services.labsim.params.vehicle.mavlink.links={links}",
+            f"services.onboard.params.connection=udpin:127.0.0.1:{remote}",
+            "services.labsim.params.multicast=false",
+            f"services.labsim.params.command_port={cmd}", "services.labsim.params.data_port=0",
+            f"services.mocap.params.command_port={cmd}",
+            "services.explorer.params.world_size_m=[3.5, 4.0]",
+            "services.explorer.params.world_center_m=[-2.0, 0.0]",
+            # No scan dropped from the mapper's inbox: the run's map.bt must hold the
+            # recorded scans (the --only mapper rebuild's condition, too).
+            "services.mapper.params.queue_scans=1000"]
+    argv = [sys.executable, "-m", "services.cli", "up", "--profile", "hil", "--until", "landed",
+            "--router", f"tcp/127.0.0.1:{free_port('tcp')}", "--run-dir", str(run),
+            "--max-wall-s", "240", "--log-level", "INFO"]
+    for s in sets:
+        argv += ["--set", s]
+    return subprocess.run(argv, cwd=REPO, env=_env(), capture_output=True, text=True,
+                          timeout=400)
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+def test_resimulate_a_real_hil_flight_bit_for_bit(tmp_path: Path) -> None:
+    run = tmp_path / "hil"
+    fly = _fly_hil(run)
+    assert fly.returncode == 0, fly.stdout[-3000:] + fly.stderr[-3000:]
+    flight = run / "flight.mcap"
+    recorded = _scans(flight)
+    assert len(recorded) > 50, len(recorded)
+    out = tmp_path / "resim"
+    res, result = _replay(str(flight), "--resimulate", "--out", str(out))
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    assert result["mode"] == "reproduce" and result["identical"], result
+    assert result["scans_identical"] == len(recorded), result
+    # The map held scans (a mapper that started too late under load would make this vacuous).
+    assert result["map"]["scans_target"] > 10, result["map"]
+    again = _scans(out / "flight.mcap")
+    assert len(again) == len(recorded)
+    assert all(_bitwise(a, b) for a, b in zip(again, recorded, strict=True))
+    _assert_same_map(run / "map.bt", out / "map.bt")
+    # The same real trajectory sensed by another LIDAR: same instants and poses, other scans.
+    res, result = _replay(str(flight), "--resimulate", "--sensor", "generic", "--out",
+                          str(tmp_path / "generic"))
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    other = _scans(tmp_path / "generic" / "flight.mcap")
+    assert [s.stamp for s in other] == [s.stamp for s in recorded]
+    assert not any(_bitwise(a, b) for a, b in zip(other, recorded, strict=True))
+    assert not result["map"]["vs_recorded_map"]["equal"]
