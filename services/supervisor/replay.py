@@ -210,6 +210,7 @@ def resimulate_offline(reader: FlightReader, out_dir: Path, scene: str | None = 
     ConfigError
         Not a HIL recording, no recorded world parameters, bad scene or sensor.
     """
+    t0 = time.monotonic()
     profile = reader.info.profile
     services = profile.get("services", {})
     if "world" not in services:
@@ -262,5 +263,10 @@ def resimulate_offline(reader: FlightReader, out_dir: Path, scene: str | None = 
         if result["mode"] == "reproduce":
             result["identical"] = bool(result["identical"] and m.get("consistent", True)
                                        and m.get("vs_recorded_map", {}).get("equal", True))
+    # The world's wall_s and speed are the re-simulation's; these include the map's rebuild.
+    result["total_wall_s"] = round(time.monotonic() - t0, 3)
+    flight = float(result.get("flight_s") or 0.0)
+    result["total_speed_x_real_time"] = round(flight / result["total_wall_s"], 2) \
+        if result["total_wall_s"] > 0 else None
     (out_dir / "resimulation.json").write_text(json.dumps(result, indent=2))
     return result

@@ -137,8 +137,7 @@ class _Collector:
 
 def _check_twin(params: Params, profile: Any, records: Iterable[Any]) -> None:
     if profile is not None:
-        prof = SimpleNamespace(clock=profile.get("clock", "wall"),
-                               pose_source=profile.get("pose_source", ""))
+        prof = SimpleNamespace(**{"clock": "wall", "pose_source": "", **profile})
         twin = world_mode(params, prof) == "twin"
     else:
         twin = params.mode == "twin" or (params.mode == "auto" and not any(

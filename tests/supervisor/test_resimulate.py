@@ -299,3 +299,30 @@ def test_resimulate_a_real_hil_flight_bit_for_bit(tmp_path: Path) -> None:
     assert [s.stamp for s in other] == [s.stamp for s in recorded]
     assert not any(_bitwise(a, b) for a, b in zip(other, recorded, strict=True))
     assert not result["map"]["vs_recorded_map"]["equal"]
+
+
+def test_the_live_window_comes_from_the_saved_stamps_not_reception_order() -> None:
+    from types import SimpleNamespace
+
+    from common.messages import Event, MapUpdate
+    from services.mapper.replay import MAP_SAVED, live_window
+
+    def scan(t: float) -> Any:
+        return SimpleNamespace(topic="scan", log_time_s=t, publish_time_s=t)
+
+    first = MapUpdate(stamp=0.0, resolution_m=0.1, centers=np.zeros((0, 3), np.float32),
+                      states=np.zeros(0, np.int8), scans_inserted=0)
+    saved = Event(stamp=9.0, kind="map_saved",
+                  data={"scans_inserted": 5, "first_scan_stamp": 3.0, "last_scan_stamp": 7.0})
+    # The mapper subscribed before scan 3.0 went out and its empty first update reached the
+    # recorder after that big scan: the reception order says the mapper missed 3.0.
+    records = [scan(1.0), scan(2.0), scan(3.0),
+               SimpleNamespace(topic="map/update", log_time_s=3.5, message=lambda: first),
+               scan(4.0), scan(5.0), scan(6.0), scan(7.0), scan(8.0),
+               SimpleNamespace(topic=MAP_SAVED, log_time_s=9.0, message=lambda: saved)]
+    w = live_window(records)
+    assert (w.skip, w.last, w.target) == (2, 6, 5) and w.source == MAP_SAVED + " stamps"
+    # Without the stamps (older recordings) the reception-order guess is off by one.
+    saved.data.pop("first_scan_stamp")
+    w = live_window(records)
+    assert (w.skip, w.last, w.target) == (3, None, 5)
