@@ -116,6 +116,8 @@ class _Job:
     recorded: Scan | None = None
     #: Cast only to keep the noise stream in step with the live run (a scan the recorder lost).
     filler: bool = False
+    #: The live world restarted before this scan (its seq went back): a fresh twin, fresh noise.
+    restart: bool = False
 
 
 class _Collector:
@@ -166,11 +168,18 @@ def _jobs(records: Iterable[Any], reproduce: bool, same_rate: bool, rate_hz: flo
                 continue
             if not isinstance(scan, Scan):
                 continue
-            if reproduce:
+            restart = scan.seq < expected
+            if reproduce and not restart:
                 for _ in range(scan.seq - expected):
                     yield _Job(scan.stamp, filler=True)
+            elif reproduce:
+                # The supervisor restarted the world: seq and the noise stream began again
+                # (the scans it cast before the restart's first recorded one, if any, lost).
+                for k in range(scan.seq):
+                    yield _Job(scan.stamp, filler=True, restart=k == 0)
+                restart = restart and scan.seq == 0
             expected = scan.seq + 1
-            yield _Job(scan.stamp, scan)
+            yield _Job(scan.stamp, scan, restart=restart)
         return
     first = next((r.publish_time_s for r in records if r.topic == "scan"), poses[0][0].stamp)
     for t in np.arange(first, poses[-1][0].stamp + 1e-9, 1.0 / rate_hz):
@@ -224,8 +233,9 @@ def resimulate(records: Iterable[Any], params: BaseModel, out_dir: Path,
     reproduce = p == recorded
     topic = p.twin.pose_topic
     poses: list[tuple[Pose, float]] = []
-    stats = {"undecodable": 0}
+    stats = {"undecodable": 0, "collisions": 0, "restarts": 0}
     for rec in records:
+        stats["collisions"] += rec.topic == "event/collision"
         if rec.topic != topic:
             continue
         try:
@@ -242,7 +252,8 @@ def resimulate(records: Iterable[Any], params: BaseModel, out_dir: Path,
     same_rate = rate_hz == make_sensor(recorded.lidar).rate_hz
     t_first, t_last = poses[0][0].stamp, poses[-1][0].stamp
     collect = _Collector()
-    twin = Twin(p, load_scene(p.scene, p.scene_seed), collect)
+    scene_obj = load_scene(p.scene, p.scene_seed)
+    twin = Twin(p, scene_obj, collect)
     stop = threading.Event()
     n = {"cast": 0, "fillers": 0, "identical": 0, "different": 0, "tracks_from_scan": 0,
          "tracks_unchecked": 0, "collisions": 0, "recorded": 0, "scans": 0}
@@ -287,6 +298,14 @@ def resimulate(records: Iterable[Any], params: BaseModel, out_dir: Path,
         i = 0
         for job in _jobs(records, reproduce, same_rate, rate_hz, poses, stats):
             n["recorded"] += job.recorded is not None
+            if job.restart and reproduce:
+                if twin.worker is not None:
+                    twin.worker.drain(timeout_s=60.0)
+                for item in collect.take():
+                    handle(*item)
+                twin.close()
+                twin = Twin(p, scene_obj, collect)
+                stats["restarts"] += 1
             while i < len(poses) and poses[i][0].stamp <= job.stamp:
                 pose, last_log = poses[i]
                 if emit is not None:
@@ -336,7 +355,8 @@ def resimulate(records: Iterable[Any], params: BaseModel, out_dir: Path,
         "scans_recorded": n["recorded"], "scans_resimulated": n["scans"],
         "lost_scans_recast": n["fillers"], "tracks_from_scan": n["tracks_from_scan"],
         "tracks_unchecked": n["tracks_unchecked"], "sweep_errors": errors,
-        "undecodable": stats["undecodable"], "collisions": n["collisions"],
+        "undecodable": stats["undecodable"], "world_restarts": stats["restarts"],
+        "collisions": {"recorded": stats["collisions"], "resimulated": n["collisions"]},
         "wall_s": round(wall, 3), "world_params": p.model_dump(mode="json"),
         "speed_x_real_time": round(flight / wall, 2) if wall > 0 else None,
     }

@@ -92,11 +92,13 @@ def _lab_poses(n: int, t0: float = 1.8e9) -> list[Pose]:
     return out
 
 
-def _write_lab_flight(path: Path) -> tuple[list[Scan], dict[str, Any]]:
+def _write_lab_flight(path: Path, restart_at: int | None = None
+                      ) -> tuple[list[Scan], dict[str, Any]]:
     """Fly the twin along :func:`_lab_poses` and record what a lossy live run records.
 
     Returns the scans the twin published (the recorded ones are those minus one) and the
-    profile recorded.
+    profile recorded.  With ``restart_at`` the world restarts at that pose (a new twin, as
+    the supervisor would start it after a crash).
     """
     from services.mapper.params import Params as MapperParams
     from services.mapper.replay import MapRebuild
@@ -114,7 +116,7 @@ def _write_lab_flight(path: Path) -> tuple[list[Scan], dict[str, Any]]:
         with lock:
             if topic == "scan":
                 published.append(msg)
-                if msg.seq == 7:
+                if msg.seq == 7 and len(published) < 10:
                     return  # the recorder lost this scan
             writer.write(topic, msg, msg.stamp + 0.01)
 
@@ -124,6 +126,9 @@ def _write_lab_flight(path: Path) -> tuple[list[Scan], dict[str, Any]]:
     next_scan = 24
     try:
         for k, pose in enumerate(_lab_poses(240 * 3)):
+            if k == restart_at:
+                twin.close()
+                twin = Twin(params, load_scene(params.scene, params.scene_seed), publish)
             if k % 53 != 11:  # the twin lost this pose
                 twin.on_pose(pose)
             if k % 37 != 5:  # the recorder lost this one
@@ -193,6 +198,18 @@ def test_resimulate_reproduces_a_lossy_lab_recording_bit_for_bit(tmp_path: Path)
     info = FlightReader(out / "flight.mcap").info
     assert info.metadata["flexhil"]["resimulated_from"] == str(flight)
     assert info.profile["services"]["world"]["params"]["scene"] == "lab-pillars"
+
+
+def test_resimulate_follows_a_world_restart(tmp_path: Path) -> None:
+    flight = tmp_path / "run" / "flight.mcap"
+    published, _ = _write_lab_flight(flight, restart_at=400)
+    recorded = _scans(flight)
+    seqs = [s.seq for s in recorded]
+    assert seqs.index(0, 1) > 0  # seq began again after the restart
+    res, result = _replay(str(flight), "--resimulate", "--out", str(tmp_path / "resim"))
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    assert result["identical"] and result["world_restarts"] == 1, result
+    assert result["scans_identical"] == len(recorded) == len(published) - 1
 
 
 def test_resimulate_with_another_sensor_or_scene_senses_the_same_poses(tmp_path: Path) -> None:
