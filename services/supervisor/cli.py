@@ -555,8 +555,12 @@ def _resimulate(reader: FlightReader, out: Path, scene: str | None, sensor: str 
                    info=f"{done_s:6.1f} / {total_s:.1f} s flight, "
                         f"{done_s / wall if wall > 0 else 0.0:4.1f}x real time")
 
+    def _status(text: str) -> None:
+        bar.update(task, info=text)
+
     with bar:
-        return resimulate_offline(reader, out, scene=scene, sensor=sensor, progress=_progress)
+        return resimulate_offline(reader, out, scene=scene, sensor=sensor, progress=_progress,
+                                  status=_status)
 
 
 # ---------------------------------------------------------------------------- evaluate

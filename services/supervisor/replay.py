@@ -186,8 +186,8 @@ def compare_maps(a: Path, b: Path) -> dict[str, Any]:
 
 def resimulate_offline(reader: FlightReader, out_dir: Path, scene: str | None = None,
                        sensor: str | None = None,
-                       progress: Callable[[float, float], None] | None = None
-                       ) -> dict[str, Any]:
+                       progress: Callable[[float, float], None] | None = None,
+                       status: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Re-simulate a HIL recording's scans and rebuild its map into ``out_dir``.
 
     Writes ``out_dir/flight.mcap`` (the poses fed to the twin, the re-cast scans, the twin's
@@ -204,6 +204,8 @@ def resimulate_offline(reader: FlightReader, out_dir: Path, scene: str | None = 
         Another scene or LIDAR model (see :func:`services.world.resim.resim_params`).
     progress
         ``progress(done_s, total_s)`` after each sweep, flight seconds.
+    status
+        ``status(text)`` when a later stage starts (the map's rebuild).
 
     Raises
     ------
@@ -242,6 +244,8 @@ def resimulate_offline(reader: FlightReader, out_dir: Path, scene: str | None = 
         writer.close()
     result = {"source": str(reader.path), **result, "flight_mcap": str(mcap)}
     if "mapper" in services:
+        if status is not None:
+            status("rebuilding the map from the re-cast scans")
         mapper = REGISTRY.get("mapper")
         assert mapper.params is not None
         mparams = mapper.params.model_validate(services["mapper"].get("params", {}))
