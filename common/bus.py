@@ -195,6 +195,8 @@ class Bus:
         self._lock = threading.Lock()
         #: Topics this bus answers queries on (their ``sent`` counts replies, not puts).
         self.answered: set[str] = set()
+        #: Topics this bus subscribed, in order (a service's inputs, as it really ran).
+        self.subscribed: list[str] = []
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -295,6 +297,8 @@ class Bus:
             key_expr = keys.key(self.vehicle, topic)
             expected = msg_type or type_for_topic(topic)
         stats = self.stats.of(topic)
+        if topic not in self.subscribed:
+            self.subscribed.append(topic)
         limits = topics.limits_of(topic)
         bucket = _Bucket(limits.rate_hz, limits.burst) if limits.rate_hz else None
 

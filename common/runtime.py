@@ -24,6 +24,9 @@ log = logging.getLogger(__name__)
 LOG_FORMAT = "%(asctime)s %(levelname)-7s %(name)s: %(message)s"
 #: Marks the log line with a service's publication counts (see :func:`published_counts`).
 PUBLISHED_TAG = "published="
+#: Marks the log line with a service's subscriptions and what arrived on each
+#: (see :func:`subscribed_counts`).
+SUBSCRIBED_TAG = "subscribed="
 #: Environment variable naming a bus user (e.g. ``supervisor``) whose liveliness token ends this
 #: process when it goes away: a service of ``docker-compose.yml`` stops with the mission driver,
 #: so that ``docker compose up`` returns when the mission is over (see :func:`stop_when_gone`).
@@ -37,6 +40,13 @@ def published_counts(bus: Bus) -> dict[str, int]:
     for topic in bus.answered:
         counts.pop(topic, None)
     return counts
+
+
+def subscribed_counts(bus: Bus) -> dict[str, int]:
+    """Messages received per topic ``bus`` subscribed (0 for a topic nothing arrived on)."""
+    with bus.stats._lock:
+        return {t: (bus.stats.topics[t].received if t in bus.stats.topics else 0)
+                for t in bus.subscribed}
 
 
 def setup_logging(level: str | int = "INFO") -> None:
@@ -239,3 +249,7 @@ def run_service(
             # One machine-readable line: what this process published, per topic (the
             # supervisor checks a recording's counts against it).
             log.info("%s down; %s%s", name, PUBLISHED_TAG, json.dumps(published_counts(bus)))
+            # And what it listened to: which topics really reached it (a profile's claim that
+            # no simulator topic feeds navigation is checked against this line).
+            log.info("%s inputs; %s%s", name, SUBSCRIBED_TAG,
+                     json.dumps(subscribed_counts(bus)))

@@ -234,6 +234,91 @@ def test_hil_short_mission_through_the_lab_stand_in(tmp_path: Path) -> None:
         assert np.hypot(traj[:, 1] - px, traj[:, 2] - py).min() > 0.5
 
 
+def test_hil_slam_short_mission_through_the_lab_stand_in(tmp_path: Path) -> None:
+    # The twin's LIDAR at the mocap pose, the autopilot's IMU over MAVLink, navigation on
+    # SLAM's estimate; mocap is the ground truth it is judged against.
+    run = tmp_path / "hil-slam"
+    cmd_port = free_port("udp")
+    sets = [*_mavlink_sets("labsim"),
+            "services.labsim.params.multicast=false",
+            f"services.labsim.params.command_port={cmd_port}",
+            "services.labsim.params.data_port=0",
+            f"services.mocap.params.command_port={cmd_port}",
+            "services.explorer.params.world_size_m=[3.5, 4.0]",
+            "services.explorer.params.world_center_m=[-2.0, 0.0]",
+            f"security.dir={tmp_path / 'security'}"]
+    res = _up("hil-slam", run, sets, "--max-wall-s", "420")
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:] + _logs(run)
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["outcome"] == "complete", (summary, _logs(run))
+    assert summary["collisions"] == 0
+    assert summary["truth_topic"] == "pose/mocap"
+    onboard_log = (run / "logs" / "onboard.log").read_text()
+    assert "onboard: pose from pose/estimate" in onboard_log
+    slam = _slam_summary(run)
+    assert slam["scans"] > 50 and slam["health"].get("lost", 0) == 0, slam
+    assert slam["predicted"] > slam["scans"], slam  # carried forward on the autopilot's IMU
+    # The IMU came from the lab stand-in's autopilot, through the onboard, not a simulator.
+    inputs = _inputs(run)
+    assert inputs["slam"]["imu"] > 500, inputs["slam"]
+    assert _published(run)["onboard"].get("imu", 0) >= inputs["slam"]["imu"]
+    # Judged against mocap with evo: errors of centimetres in a room.
+    assert summary["ate_rmse_m"] is not None and summary["ate_rmse_m"] < 0.15, summary
+    assert summary["map_agreement"] >= 0.85, summary
+    traj = _tum(run)
+    assert traj[:, 3].max() > 0.8
+
+
+def _tagged(run_dir: Path, tag: str) -> dict[str, dict[str, int]]:
+    """Per service, the JSON after ``tag`` on its last tagged log line."""
+    out: dict[str, dict[str, int]] = {}
+    for f in (run_dir / "logs").glob("*.log"):
+        lines = [ln for ln in f.read_text(errors="replace").splitlines() if tag in ln]
+        if lines:
+            out[f.stem] = json.loads(lines[-1].split(tag, 1)[1])
+    return out
+
+
+def _inputs(run_dir: Path) -> dict[str, dict[str, int]]:
+    return _tagged(run_dir, "subscribed=")
+
+
+def _published(run_dir: Path) -> dict[str, dict[str, int]]:
+    return _tagged(run_dir, "published=")
+
+
+def test_autonomous_navigation_hears_nothing_from_the_simulator(tmp_path: Path) -> None:
+    # The simulator stands in for the VLP-16 (UDP packets) and the flight controller (signed
+    # MAVLink) only: what every navigation service subscribed, and what reached it, proves
+    # that no simulator topic fed the navigation.
+    run = tmp_path / "autonomous"
+    lidar_port = free_port("udp")
+    sets = [*_mavlink_sets("world"),
+            f"services.world.params.lidar.packets_port={lidar_port}",
+            f"services.lidar.params.port={lidar_port}",
+            f"security.dir={tmp_path / 'security'}"]
+    res = _up("autonomous", run, sets, "--until", "forever", "--max-wall-s", "60",
+              "--no-record")
+    assert res.returncode in (0, 1), res.stdout[-3000:] + res.stderr[-3000:] + _logs(run)
+    inputs, published = _inputs(run), _published(run)
+    navigation = ("lidar", "slam", "mapper", "explorer", "global_planner", "local_planner",
+                  "onboard")
+    assert set(navigation) <= set(inputs), (sorted(inputs), _logs(run))
+    simulator_only = {"pose/truth", "pose/mocap", "clock", "event/collision"}
+    for name in navigation:
+        heard = set(inputs[name])
+        assert not heard & simulator_only, (name, inputs[name])
+    # scan and imu are topics the world can publish too: here it published neither, so what
+    # SLAM received came from the lidar driver and from the onboard's autopilot link.
+    assert "scan" not in published["world"] and "imu" not in published["world"], published
+    assert published["lidar"]["scan"] > 20 and 0 < inputs["slam"]["scan"] <= \
+        published["lidar"]["scan"], (published, inputs["slam"])
+    assert published["onboard"]["imu"] > 200 and inputs["slam"]["imu"] > 200, (
+        published["onboard"], inputs["slam"])
+    # SLAM started from the take-off point, not from a simulator pose.
+    assert "from pose/none" in (run / "logs" / "slam.log").read_text()
+
+
 def test_hil_mocap_stops_mid_flight_holds_then_lands(tmp_path: Path) -> None:
     run = tmp_path / "hil-outage"
     cmd_port = free_port("udp")
