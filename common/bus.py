@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import json
 import logging
+import math
+import re
 import threading
 import time
 from collections.abc import Callable
@@ -24,7 +26,7 @@ import zenoh
 from common import keys, topics
 from common.codec import check_size, decode, encode
 from common.config import ZenohConfig
-from common.errors import BusError, BusTimeout, DecodeError
+from common.errors import BusError, BusInterrupted, BusTimeout, DecodeError
 from common.messages import Message, type_for_topic
 
 log = logging.getLogger(__name__)
@@ -121,6 +123,74 @@ def zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
     return conf
 
 
+#: Backoff of a client waiting for its router (:meth:`Bus.open` with ``wait``): first and
+#: longest pause between attempts, s.  5 s bounds how late a service notices its router.
+BACKOFF_FIRST_S = 0.2
+BACKOFF_MAX_S = 5.0
+#: A client still waiting logs one line this often, s (not one per attempt).
+WAIT_LOG_EVERY_S = 30.0
+
+
+class _OpenAttempt:
+    """One ``zenoh.open`` in a thread, so the caller can give up on it and still not leak it."""
+
+    def __init__(self, conf: zenoh.Config) -> None:
+        self.session: zenoh.Session | None = None
+        self.error: Exception | None = None
+        self._abandoned = False
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._run, args=(conf,), name="zenoh-open",
+                                        daemon=True)
+        self._thread.start()
+
+    def _run(self, conf: zenoh.Config) -> None:
+        try:
+            session = zenoh.open(conf)
+        except Exception as exc:  # zenoh raises ZError on bad endpoints or no router
+            self.error = exc
+            return
+        with self._lock:
+            abandoned = self._abandoned
+            if not abandoned:
+                self.session = session
+        if abandoned:
+            try:
+                session.close()
+            except Exception:
+                pass
+
+    def join(self, timeout_s: float) -> bool:
+        """Whether the attempt has ended (opened or failed) within ``timeout_s``."""
+        self._thread.join(timeout_s)
+        return not self._thread.is_alive()
+
+    def abandon(self) -> None:
+        """The caller gave up: a session that opens after this is closed at once."""
+        with self._lock:
+            self._abandoned = True
+            session, self.session = self.session, None
+        if session is not None:
+            try:
+                session.close()
+            except Exception:
+                pass
+
+
+def _connect_endpoints(conf: zenoh.Config) -> list[str]:
+    try:
+        eps = json.loads(conf.get_json("connect/endpoints") or "[]")
+    except Exception:  # an odd config shape: the caller's own list is used instead
+        return []
+    if isinstance(eps, dict):  # per-mode endpoints
+        eps = eps.get("client", [])
+    return [str(e) for e in eps] if isinstance(eps, list) else []
+
+
+def _short_error(exc: Exception) -> str:
+    # Zenoh's messages end with the Rust source location of the error: noise in a log line.
+    return re.sub(r"\s+at \S+\.rs:\d+\.?$", "", str(exc)).strip()
+
+
 class _Bucket:
     """Token bucket: ``rate_hz`` on average, ``burst`` in a row (thread-safe)."""
 
@@ -198,27 +268,37 @@ class Bus:
 
     # ------------------------------------------------------------------ lifecycle
 
-    def open(self) -> Bus:
-        """Open the session (deadline ``cfg.timeout_s``) and declare the liveliness token."""
+    def open(self, wait: bool = False, stop: threading.Event | None = None) -> Bus:
+        """Open the session and declare the liveliness token.
+
+        Parameters
+        ----------
+        wait
+            Wait for the router like a daemon (see :meth:`_open_waiting`): a client retries
+            with a capped exponential backoff until it connects, ``stop`` is set or
+            ``cfg.connect_timeout_s`` passes (services, :func:`common.runtime.run_service`).
+            Without it, one attempt with the deadline ``cfg.timeout_s`` (tools, tests).  Peers
+            and routers need no router and always make one attempt.
+        stop
+            Set by a signal handler or the caller: stop waiting.
+
+        Raises
+        ------
+        BusError
+            One attempt failed (``wait`` off), or the Zenoh config is invalid.
+        BusTimeout
+            The attempt, or with ``wait`` the whole wait (``cfg.connect_timeout_s``), passed
+            its deadline; the message names the endpoints.
+        BusInterrupted
+            ``stop`` was set while waiting.
+        """
         if self._session is not None:
             return self
-        result: dict[str, Any] = {}
-
-        def _open() -> None:
-            try:
-                result["session"] = zenoh.open(zenoh_config(self.cfg))
-            except Exception as exc:  # zenoh raises ZError on bad endpoints
-                result["error"] = exc
-
-        t = threading.Thread(target=_open, name="zenoh-open", daemon=True)
-        t.start()
-        t.join(self.cfg.timeout_s)
-        if t.is_alive():
-            raise BusTimeout(f"opening the Zenoh session took longer than {self.cfg.timeout_s} s")
-        if "error" in result:
-            raise BusError(f"cannot open Zenoh session ({self.cfg.mode}, connect="
-                           f"{self.cfg.connect}, listen={self.cfg.listen}): {result['error']}")
-        self._session = result["session"]
+        conf = zenoh_config(self.cfg)
+        if wait and self.cfg.mode == "client":
+            self._session = self._open_waiting(conf, stop)
+        else:
+            self._session = self._attempt(conf, self.cfg.timeout_s)
         if self.service:
             self._token = self._session.liveliness().declare_token(
                 keys.alive(self.vehicle, self.service)
@@ -226,6 +306,76 @@ class Bus:
         log.debug("bus open: mode=%s connect=%s listen=%s", self.cfg.mode, self.cfg.connect,
                   self.cfg.listen)
         return self
+
+    def _attempt(self, conf: zenoh.Config, timeout_s: float) -> zenoh.Session:
+        attempt = _OpenAttempt(conf)
+        if not attempt.join(timeout_s):
+            attempt.abandon()
+            raise BusTimeout(f"opening the Zenoh session took longer than {timeout_s} s")
+        if attempt.error is not None:
+            raise BusError(f"cannot open Zenoh session ({self.cfg.mode}, connect="
+                           f"{self.cfg.connect}, listen={self.cfg.listen}): {attempt.error}")
+        assert attempt.session is not None
+        return attempt.session
+
+    def _open_waiting(self, conf: zenoh.Config, stop: threading.Event | None) -> zenoh.Session:
+        """Connect a client to its router, however long the router takes to come up.
+
+        Each attempt fails fast (Zenoh's own ``connect/timeout_ms`` forced to 0: a config
+        file's ``-1`` would block inside ``zenoh.open``, deaf to ``stop`` and silent), then
+        waits ``BACKOFF_FIRST_S`` doubling to ``BACKOFF_MAX_S``.  The first failure is logged,
+        then one line every ``WAIT_LOG_EVERY_S``.
+        """
+        conf.insert_json5("connect/timeout_ms", "0")
+        endpoints = _connect_endpoints(conf) or list(self.cfg.connect)
+        where = ", ".join(endpoints) or "(no connect endpoint)"
+        limit = self.cfg.connect_timeout_s
+        started = time.monotonic()
+        deadline = math.inf if limit is None else started + limit
+        stop = stop or threading.Event()
+        delay = BACKOFF_FIRST_S
+        attempts = 0
+        next_log = started
+        last_error = ""
+        while True:
+            attempts += 1
+            attempt = _OpenAttempt(conf)
+            attempt_end = min(deadline, time.monotonic() + self.cfg.timeout_s)
+            while not attempt.join(0.1):
+                if stop.is_set() or time.monotonic() >= attempt_end:
+                    break
+            if attempt.session is not None:
+                if attempts > 1:
+                    log.info("connected to the Zenoh router at %s after %.1f s (%d attempts)",
+                             where, time.monotonic() - started, attempts)
+                return attempt.session
+            if attempt.error is None:
+                # Still in zenoh.open (a handshake stuck on a stalled link): give it up; should
+                # it succeed later, its session is closed.
+                attempt.abandon()
+                last_error = f"no answer within {self.cfg.timeout_s} s"
+            else:
+                last_error = _short_error(attempt.error)
+            now = time.monotonic()
+            if stop.is_set():
+                raise BusInterrupted(f"stopped while waiting for the Zenoh router at {where}")
+            if now >= deadline:
+                raise BusTimeout(
+                    f"no Zenoh router reachable at {where} within {limit:g} s "
+                    f"({attempts} attempt{'s' if attempts > 1 else ''}; last error: "
+                    f"{last_error})")
+            if now >= next_log:
+                if attempts == 1:
+                    log.warning("no Zenoh router at %s yet (%s): retrying every %g s up to "
+                                "%g s, %s", where, last_error, BACKOFF_FIRST_S, BACKOFF_MAX_S,
+                                "forever" if limit is None else f"for {limit:g} s")
+                else:
+                    log.warning("still no Zenoh router at %s after %.0f s (%d attempts; %s)",
+                                where, now - started, attempts, last_error)
+                next_log = now + WAIT_LOG_EVERY_S
+            if stop.wait(min(delay, max(0.0, deadline - now))):
+                raise BusInterrupted(f"stopped while waiting for the Zenoh router at {where}")
+            delay = min(BACKOFF_MAX_S, delay * 2.0)
 
     def close(self) -> None:
         """Undeclare everything and close the session; safe to call twice."""

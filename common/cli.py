@@ -2,8 +2,9 @@
 
 Every service's ``cli.py`` is one call to :func:`service_app`: the options every service takes
 (``--profile``, ``--vehicle``, ``--mode``, ``--connect``, ``--listen``, ``--zenoh-config``,
-``--log-level``, ``--set``) are declared here once, the service declares only its own extra
-options as the parameters of a small function that turns them into overrides::
+``--connect-timeout``, ``--log-level``, ``--set``) are declared here once, the service declares
+only its own extra options as the parameters of a small function that turns them into
+overrides::
 
     def _options(
         strategy: Annotated[str | None, typer.Option("--strategy", help="...")] = None,
@@ -56,6 +57,13 @@ ZenohConfigOpt = Annotated[
         "--zenoh-config", help="json5 Zenoh config file to start from (TLS, access rules, "
         "limits; e.g. deploy/zenoh/*.json5); --mode/--connect/--listen still override it")
 ]
+ConnectTimeoutOpt = Annotated[
+    float | None, typer.Option(
+        "--connect-timeout", min=0.001, metavar="S",
+        help="give up after S seconds without a Zenoh router (exit 1 naming the endpoint); "
+        "default: the profile's zenoh.connect_timeout_s, else wait forever, retrying with "
+        "backoff")
+]
 LogLevelOpt = Annotated[str, typer.Option("--log-level", help="DEBUG, INFO, WARNING, ERROR")]
 SetOpt = Annotated[
     list[str] | None,
@@ -85,6 +93,7 @@ def run_cli(
     sets: list[str] | None = None,
     overrides: dict[str, Any] | None = None,
     zenoh_config: str | None = None,
+    connect_timeout_s: float | None = None,
 ) -> None:
     """Run a service body from a CLI command, mapping errors to exit codes."""
     setup_logging(log_level)
@@ -93,7 +102,7 @@ def run_cli(
     try:
         run_service(service, body, profile=profile, vehicle=vehicle, mode=mode,
                     connect=connect, listen=listen, sets=sets or (), overrides=overrides,
-                    zenoh_config=zenoh_config)
+                    zenoh_config=zenoh_config, connect_timeout_s=connect_timeout_s)
     except ConfigError as exc:
         fail(str(exc), 2)
     except FlexhilError as exc:
@@ -140,13 +149,14 @@ def _common_parameters(default_profile: str) -> list[inspect.Parameter]:
         p("connect", ConnectOpt, None),
         p("listen", ListenOpt, None),
         p("zenoh_config", ZenohConfigOpt, None),
+        p("connect_timeout", ConnectTimeoutOpt, None),
         p("log_level", LogLevelOpt, "INFO"),
         p("sets", SetOpt, None),
     ]
 
 
-_COMMON_NAMES = ("profile", "vehicle", "mode", "connect", "listen", "zenoh_config", "log_level",
-                 "sets")
+_COMMON_NAMES = ("profile", "vehicle", "mode", "connect", "listen", "zenoh_config",
+                 "connect_timeout", "log_level", "sets")
 
 
 def _resolve_body(body: str | Body) -> Body:
@@ -217,7 +227,7 @@ def service_app(
             common["connect"], common["listen"], common["log_level"],
             [*(common["sets"] or []), *launch.sets],
             overrides={k: v for k, v in launch.overrides.items() if v is not None},
-            zenoh_config=common["zenoh_config"],
+            zenoh_config=common["zenoh_config"], connect_timeout_s=common["connect_timeout"],
         )
 
     command.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]

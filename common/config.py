@@ -89,7 +89,12 @@ class ZenohConfig(BaseModel):
     multicast_scouting: bool = Field(
         False, description="UDP multicast discovery; off so labs do not cross-talk"
     )
-    timeout_s: float = Field(10.0, gt=0, description="deadline to open the session")
+    timeout_s: float = Field(10.0, gt=0, description="deadline of one attempt to open the "
+                             "session")
+    connect_timeout_s: float | None = Field(
+        None, gt=0, description="a service in client mode waits for its router this long at "
+        "most, retrying with backoff, then fails naming the endpoints (--connect-timeout); "
+        "null: forever, like a daemon")
     config_file: str | None = Field(
         None, description="json5 Zenoh config to start from (TLS, access rules, limits); "
         "mode and endpoints above are written over it")

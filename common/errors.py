@@ -32,6 +32,10 @@ class BusTimeout(BusError):
     """A bus wait (query, liveliness, first message) passed its deadline."""
 
 
+class BusInterrupted(BusError):
+    """A bus wait (a client waiting for its router) was ended by a stop request."""
+
+
 class SceneError(FlexhilError):
     """A scene description or mesh is invalid."""
 

@@ -17,7 +17,7 @@ from pydantic import BaseModel
 from common.bus import Bus
 from common.clock import Clock, make_clock
 from common.config import Profile, ZenohConfig, load_profile
-from common.errors import ConfigError
+from common.errors import BusInterrupted, ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -65,12 +65,16 @@ class ServiceContext:
 def zenoh_with_overrides(
     base: ZenohConfig, mode: str | None = None, connect: Sequence[str] | None = None,
     listen: Sequence[str] | None = None, config_file: str | None = None,
+    connect_timeout_s: float | None = None,
 ) -> ZenohConfig:
     """The profile's Zenoh settings with CLI flags on top (validated).
 
     With ``config_file`` (``--zenoh-config``) the file replaces the profile's ``zenoh``
     section: its mode and endpoints hold unless ``mode``/``connect``/``listen`` are given.
+    ``connect_timeout_s`` (``--connect-timeout``) replaces the profile's.
     """
+    if connect_timeout_s is not None:
+        base = base.model_copy(update={"connect_timeout_s": connect_timeout_s})
     if config_file:
         from common.bus import load_config_file
 
@@ -79,7 +83,9 @@ def zenoh_with_overrides(
         file_mode = json.loads(load_config_file(config_file).get_json("mode") or "null")
         data: dict[str, Any] = {"mode": mode or file_mode or "peer",
                                 "connect": list(connect or []), "listen": list(listen or []),
-                                "timeout_s": base.timeout_s, "config_file": config_file}
+                                "timeout_s": base.timeout_s,
+                                "connect_timeout_s": base.connect_timeout_s,
+                                "config_file": config_file}
         return ZenohConfig.model_validate(data)
     data = base.model_dump()
     if mode:
@@ -203,11 +209,22 @@ def run_service(
     overrides: dict[str, Any] | None = None,
     stop: threading.Event | None = None,
     zenoh_config: str | None = None,
+    connect_timeout_s: float | None = None,
 ) -> None:
     """Load the profile, open the bus, run ``body(ctx)`` until stopped, close everything.
 
     ``overrides`` are service-specific CLI values (e.g. ``{"speed": 4.0}``), merged into the
     service's params where the names match and otherwise left for the body in ``ctx.overrides``.
+
+    A client waits for its router like a daemon: it retries with backoff until the router
+    answers (:meth:`common.bus.Bus.open`), for at most ``connect_timeout_s`` (default: the
+    profile's ``zenoh.connect_timeout_s``; none: forever); a stop signal meanwhile ends the
+    service cleanly, before its body ever runs.
+
+    Raises
+    ------
+    BusTimeout
+        No router within ``connect_timeout_s``; the message names the endpoints.
     """
     prof = load_profile(profile, sets=sets)
     raw_params = dict(prof.service(name).params)
@@ -222,10 +239,16 @@ def run_service(
     params = prof.params_for(name)
     veh = vehicle or prof.vehicle
     zcfg = secured_zenoh(prof, zenoh_with_overrides(prof.zenoh, mode, connect, listen,
-                                                    zenoh_config), name, veh)
+                                                    zenoh_config, connect_timeout_s), name, veh)
     stop = stop or threading.Event()
     install_stop_signals(stop)
-    with Bus(zcfg, vehicle=veh, service=name) as bus:
+    bus = Bus(zcfg, vehicle=veh, service=name)
+    try:
+        bus.open(wait=True, stop=stop)
+    except BusInterrupted:
+        log.info("%s stopped before its Zenoh router answered", name)
+        return
+    with bus:
         follow_from_env(bus, stop)
         clock = make_clock(prof, bus)
         ctx = ServiceContext(name=name, profile=prof, params=params, bus=bus, clock=clock,

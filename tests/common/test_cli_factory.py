@@ -24,10 +24,12 @@ def calls(monkeypatch: pytest.MonkeyPatch) -> list[dict[str, Any]]:
 
     def fake_run_cli(service: str, body: Any, profile: str, vehicle: Any, mode: Any,
                      connect: Any, listen: Any, log_level: str, sets: Any,
-                     overrides: Any = None, zenoh_config: Any = None) -> None:
+                     overrides: Any = None, zenoh_config: Any = None,
+                     connect_timeout_s: Any = None) -> None:
         seen.append(dict(service=service, body=body, profile=profile, vehicle=vehicle,
                          mode=mode, connect=connect, listen=listen, log_level=log_level,
-                         sets=sets, overrides=overrides, zenoh_config=zenoh_config))
+                         sets=sets, overrides=overrides, zenoh_config=zenoh_config,
+                         connect_timeout_s=connect_timeout_s))
 
     monkeypatch.setattr(cli, "run_cli", fake_run_cli)
     return seen
@@ -47,9 +49,11 @@ def test_common_and_own_options(calls: list[dict[str, Any]]) -> None:
     res = runner.invoke(app, ["--vehicle", "uav7", "--mode", "client", "-e", "tcp/1.2.3.4:1",
                               "-e", "tcp/1.2.3.4:2", "--listen", "tcp/0.0.0.0:9",
                               "--log-level", "DEBUG", "--set", "x.y=2", "--speed", "4",
-                              "--fresh", "--zenoh-config", "deploy/zenoh/onboard-client.json5"])
+                              "--fresh", "--zenoh-config", "deploy/zenoh/onboard-client.json5",
+                              "--connect-timeout", "2.5"])
     assert res.exit_code == 0, res.output
     [c] = calls
+    assert c["connect_timeout_s"] == 2.5
     assert c["zenoh_config"] == "deploy/zenoh/onboard-client.json5"
     assert c["service"] == "thing" and c["body"] is _body and c["profile"] == "hil"
     assert c["vehicle"] == "uav7" and c["mode"] == "client" and c["log_level"] == "DEBUG"
@@ -64,6 +68,7 @@ def test_flags_not_given_are_not_overrides(calls: list[dict[str, Any]]) -> None:
     assert runner.invoke(app, ["-p", "sim-slam"]).exit_code == 0
     assert calls[0]["profile"] == "sim-slam"
     assert calls[0]["overrides"] == {} and calls[0]["sets"] == []
+    assert calls[0]["connect_timeout_s"] is None  # the profile's, else wait forever
 
 
 def test_dict_options_and_lazy_body(calls: list[dict[str, Any]]) -> None:
@@ -83,7 +88,7 @@ def test_no_options(calls: list[dict[str, Any]]) -> None:
     res = runner.invoke(app, ["--help"], env={"COLUMNS": "200"})
     assert res.exit_code == 0
     for flag in ("--profile", "--vehicle", "--mode", "--connect", "--listen", "--log-level",
-                 "--set"):
+                 "--set", "--connect-timeout"):
         assert flag in res.output
     assert runner.invoke(app, []).exit_code == 0 and calls[0]["profile"] == "sim"
 
