@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import re
 import shlex
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -24,6 +26,7 @@ from services.deploy.core import (
     service_command,
     strip_json5_comments,
 )
+from services.deploy.core.plan import UNIT_NAME
 
 REPO = Path(__file__).resolve().parents[2]
 UNIT = (REPO / "deploy/systemd/flexhil-onboard.service").read_text()
@@ -135,10 +138,38 @@ def test_service_command_and_unit() -> None:
         line.split("=", 1) for line in unit.splitlines() if "=" in line and not line.startswith("#")
     )
     assert lines["ExecStart"] == " ".join(cmd)
-    assert lines["Restart"] == "on-failure"
-    assert lines["User"] == "pi"
+    assert lines["Restart"] == "always" and float(lines["RestartSec"]) > 0
+    assert lines["StartLimitIntervalSec"] == "0"  # systemd never gives up restarting it
+    # A dedicated user, never the deploying one (pi) nor root, and a hardened sandbox.
+    assert lines["User"] == "flexhil" and lines["Group"] == "flexhil"
+    assert lines["NoNewPrivileges"] == "yes"
+    assert lines["ProtectSystem"] == "strict" and lines["StateDirectory"] == "flexhil"
+    assert lines["MemoryMax"] == "80M"  # the onboard budget (issue 6: peak RSS <= 80 MB)
     assert lines["WantedBy"] == "multi-user.target"
-    assert "@" not in unit.replace("pi@", "")
+    # No --connect-timeout: the service waits for the ground router as long as it takes.
+    assert "--connect-timeout" not in lines["ExecStart"]
+    assert "@" not in unit
+    with pytest.raises(DeployError, match="service user"):
+        _opts(service_user="root")
+
+
+def test_rendered_unit_passes_systemd_analyze_verify(tmp_path) -> None:
+    analyze = shutil.which("systemd-analyze")
+    if analyze is None:
+        pytest.skip("systemd-analyze is not installed (apt-get install systemd)")
+    prefix = tmp_path / "fh"
+    exe = prefix / "venv" / "bin" / "flexhil"
+    exe.parent.mkdir(parents=True)
+    exe.write_text("#!/bin/sh\n")
+    exe.chmod(0o755)
+    unit = tmp_path / UNIT_NAME
+    unit.write_text(render_unit(UNIT, _opts(prefix=str(prefix))))
+    # --man=no: the Documentation= link is a file on the target; root: the User= need not
+    # exist for verify, but keep the run independent of this machine's users.
+    r = subprocess.run([analyze, "verify", "--man=no", str(unit)], capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "Unknown" not in r.stderr and "Invalid" not in r.stderr, r.stderr
 
 
 def test_launcher_renders_to_valid_bash() -> None:
@@ -296,7 +327,8 @@ def test_signing_key_is_shipped_owner_only_and_never_printed(tmp_path: Path) -> 
     written = Path(step.write_path or "")
     assert written.read_text() == key + "\n"
     assert written.stat().st_mode & 0o777 == 0o600
-    assert 'install -m 0600 "$STAGE/files/mavlink.key"' in INSTALLER
+    # Installed 0600 (owned by the service's user under systemd).
+    assert re.search(r'install -m 0600 [^\n]*"\$STAGE/files/mavlink.key"', INSTALLER)
     # A profile without signing ships no key and passes no key file.
     plain = _opts()
     assert "--set" not in service_command(plain)

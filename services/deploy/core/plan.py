@@ -29,6 +29,8 @@ MAVLINK_KEY_NAME = "mavlink.key"
 SECRET_FILES = frozenset({MAVLINK_KEY_NAME})
 LAUNCHER_NAME = "flexhil-onboard-launch"
 DEFAULT_PREFIX = "/opt/flexhil"
+#: The system user the systemd unit runs the service as (created by the installer).
+SERVICE_USER = "flexhil"
 INIT_SYSTEMS = ("auto", "systemd", "launcher")
 #: What of the checkout goes into the wheel (see pyproject's packages.find and readme).
 SOURCE_ITEMS = ("pyproject.toml", "README.md", "common", "services")
@@ -152,6 +154,8 @@ class DeployOptions:
     init: str = "auto"
     service: str = "onboard"
     vehicle: str = "uav1"
+    #: Dedicated system user of the systemd unit (the launcher runs as the deploying user).
+    service_user: str = SERVICE_USER
     connect_timeout_s: int = 10
     #: Local paths of the TLS material to ship under mtls: ``(ca, cert, key)``; None: plain.
     tls_files: tuple[str, str, str] | None = None
@@ -177,6 +181,9 @@ class DeployOptions:
         _check_path("remote python", self.remote_python)
         if self.init not in INIT_SYSTEMS:
             raise DeployError(f"init {self.init!r} must be one of {', '.join(INIT_SYSTEMS)}")
+        if not _USER.match(self.service_user) or self.service_user == "root":
+            raise DeployError(f"invalid service user {self.service_user!r} (a system user, "
+                              "never root)")
         if not _NAME.match(self.service) or not _NAME.match(self.vehicle):
             raise DeployError(f"invalid service {self.service!r} or vehicle {self.vehicle!r}")
         if not re.match(r"^cp3\d{1,2}$", self.python_tag) or not _NAME.match(self.arch):
@@ -350,8 +357,9 @@ def _fill(template: str, values: dict[str, str]) -> str:
 
 
 def render_unit(template: str, opts: DeployOptions) -> str:
-    """The systemd unit ``flexhil-onboard.service`` for these options."""
-    user = opts.target.user or "root"
+    """The systemd unit ``flexhil-onboard.service`` for these options (hardened, run as
+    ``opts.service_user``)."""
+    user = opts.service_user
     return _fill(
         template,
         {
@@ -557,7 +565,7 @@ def plan_deploy(
                 shlex.join([
                     "bash", f"{rs}/files/install-onboard.sh",
                     rs, opts.prefix, opts.init, opts.remote_python,
-                    wh.rsplit("/", 1)[-1], str(opts.command_timeout_s),
+                    wh.rsplit("/", 1)[-1], str(opts.command_timeout_s), opts.service_user,
                 ]),
             ),
             timeout_s=opts.command_timeout_s + 30,

@@ -1,12 +1,14 @@
 #!/usr/bin/env bash
 # Runs on the onboard computer (copied there by flexhil deploy onboard):
-#   install-onboard.sh STAGE PREFIX INIT PYTHON WHEELHOUSE_NAME TIMEOUT_S
+#   install-onboard.sh STAGE PREFIX INIT PYTHON WHEELHOUSE_NAME TIMEOUT_S [SERVICE_USER]
 # creates PREFIX/venv offline from the copied wheelhouse, installs the profile and the Zenoh
 # client config under PREFIX/etc, installs flexhil-onboard.service (INIT=systemd) or the pid-file
 # launcher (INIT=launcher), then enables and starts it.  INIT=auto picks systemd when it runs.
+# Under systemd the service runs as SERVICE_USER (default flexhil), a system user without a
+# login that is created here, owns the keys and is in the serial ports' group (dialout).
 set -euo pipefail
 
-STAGE=$1 PREFIX=$2 INIT=$3 PY=$4 WHEELHOUSE=$STAGE/$5 TIMEOUT_S=$6
+STAGE=$1 PREFIX=$2 INIT=$3 PY=$4 WHEELHOUSE=$STAGE/$5 TIMEOUT_S=$6 SERVICE_USER=${7:-flexhil}
 UNIT=flexhil-onboard.service
 LAUNCHER=flexhil-onboard-launch
 
@@ -37,6 +39,15 @@ elif [[ -x "$PREFIX/bin/$LAUNCHER" ]]; then
   "$PREFIX/bin/$LAUNCHER" stop || true
 fi
 
+if [[ $INIT == systemd ]] && ! id -u "$SERVICE_USER" >/dev/null 2>&1; then
+  log "creating the system user $SERVICE_USER"
+  $SUDO useradd --system --user-group --no-create-home --home-dir /var/lib/flexhil \
+    --shell /usr/sbin/nologin "$SERVICE_USER"
+fi
+if [[ $INIT == systemd ]] && getent group dialout >/dev/null 2>&1; then
+  $SUDO usermod -a -G dialout "$SERVICE_USER"  # MAVLink over /dev/ttyUSB*, /dev/ttyAMA*
+fi
+
 $SUDO mkdir -p "$PREFIX"
 [[ -n "$SUDO" ]] && $SUDO chown "$(id -u):$(id -g)" "$PREFIX"
 mkdir -p "$PREFIX/etc" "$PREFIX/bin" "$PREFIX/run" "$PREFIX/log"
@@ -58,20 +69,30 @@ with_timeout "$PREFIX/venv/bin/python" -m pip install --quiet --no-index --disab
 install -m 0644 "$STAGE/files/profile.yaml" "$PREFIX/etc/profile.yaml"
 install -m 0644 "$STAGE/files/zenoh-client.json5" "$PREFIX/etc/zenoh-client.json5"
 install -m 0755 "$STAGE/files/$LAUNCHER" "$PREFIX/bin/$LAUNCHER"
+# Secrets go to a directory the service's user owns: the deploying user under the launcher,
+# the dedicated one under systemd (installed with sudo, since that directory is not ours then).
+KEYS_SUDO="" KEYS_OWNER=()
+if [[ $INIT == systemd ]]; then
+  KEYS_SUDO=$SUDO KEYS_OWNER=(-o "$SERVICE_USER" -g "$SERVICE_USER")
+fi
 # The profile's MAVLink signing key (only when it signs): owner-only, and out of the stage.
 if [[ -f "$STAGE/files/mavlink.key" ]]; then
-  install -d -m 0700 "$PREFIX/etc/security"
-  install -m 0600 "$STAGE/files/mavlink.key" "$PREFIX/etc/security/mavlink.key"
+  $KEYS_SUDO install -d -m 0700 ${KEYS_OWNER[@]+"${KEYS_OWNER[@]}"} "$PREFIX/etc/security"
+  $KEYS_SUDO install -m 0600 ${KEYS_OWNER[@]+"${KEYS_OWNER[@]}"} "$STAGE/files/mavlink.key" \
+    "$PREFIX/etc/security/mavlink.key"
   rm -f "$STAGE/files/mavlink.key"
   log "MAVLink signing key installed in $PREFIX/etc/security (mode 0600)"
 fi
 # mtls: the service's certificate and its key (0600, readable by the service user only), and
 # the CA's certificate. The staged copy of the key is removed once installed.
 if [[ -f "$STAGE/files/security/identity.key" ]]; then
-  install -d -m 0700 "$PREFIX/etc/security"
-  install -m 0644 "$STAGE/files/security/ca.pem" "$PREFIX/etc/security/ca.pem"
-  install -m 0644 "$STAGE/files/security/identity.pem" "$PREFIX/etc/security/identity.pem"
-  install -m 0600 "$STAGE/files/security/identity.key" "$PREFIX/etc/security/identity.key"
+  $KEYS_SUDO install -d -m 0700 ${KEYS_OWNER[@]+"${KEYS_OWNER[@]}"} "$PREFIX/etc/security"
+  $KEYS_SUDO install -m 0644 ${KEYS_OWNER[@]+"${KEYS_OWNER[@]}"} "$STAGE/files/security/ca.pem" \
+    "$PREFIX/etc/security/ca.pem"
+  $KEYS_SUDO install -m 0644 ${KEYS_OWNER[@]+"${KEYS_OWNER[@]}"} "$STAGE/files/security/identity.pem" \
+    "$PREFIX/etc/security/identity.pem"
+  $KEYS_SUDO install -m 0600 ${KEYS_OWNER[@]+"${KEYS_OWNER[@]}"} "$STAGE/files/security/identity.key" \
+    "$PREFIX/etc/security/identity.key"
   rm -f "$STAGE/files/security/identity.key"
 fi
 
