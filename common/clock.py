@@ -54,6 +54,9 @@ class SimClock:
         self._started = False
         self._cond = threading.Condition()
         self.speed = 1.0
+        #: Host wall time (s, UNIX) the latest tick was published at (0: not given), so a
+        #: reader can tell a tick delivered late (a link stall) from a fresh one.
+        self.wall_time = 0.0
 
     def feed(self, msg: ClockMsg) -> None:
         """Advance to ``msg.stamp`` (ticks going backwards are ignored)."""
@@ -62,6 +65,7 @@ class SimClock:
                 self._t = msg.stamp
                 self._started = True
                 self.speed = msg.speed
+                self.wall_time = msg.wall_time
                 self._cond.notify_all()
 
     @property

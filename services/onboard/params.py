@@ -142,7 +142,8 @@ class Params(BaseModel):
     path_timeout_s: float = Field(1.0, ge=0.0, description="in FLIGHT, no path/local for "
                                   "this long -> drop the waypoints and hover until a fresh "
                                   "path (s, wall clock; 0 = off); the local planner "
-                                  "republishes at >= 2 Hz")
+                                  "republishes at >= 2 Hz.  A path whose stamp is older than "
+                                  "this when it arrives is dropped, never flown")
     geofence_enabled: bool = Field(True, description="reject waypoints and hold outside the box")
     geofence_min_m: tuple[float, float, float] = Field(
         (-50.0, -50.0, -0.5), description="geofence box lower corner (m, ENU world)"

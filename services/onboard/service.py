@@ -6,7 +6,9 @@ loop (``loop_rate_hz``, wall clock: the autopilot's offboard timeout runs on rea
 snapshot, calls :func:`~services.onboard.core.machine.step` and applies its commands through the
 MAVLink adapter, and ``onboard/state`` is published on every transition and at
 ``state_rate_hz`` otherwise.  If the loop ends in flight, for whatever reason (stop signal,
-exception), the ``finally`` path commands a land.
+exception), the ``finally`` path commands a land.  Poses and paths are aged by their stamps, not
+their arrival: a burst delivered after a link stall is not fresh, and a path older than
+``path_timeout_s`` is dropped unflown.
 
 Imports only base dependencies (zenoh, numpy, msgpack, pydantic, pymavlink): the onboard
 computer does not install the ground extra.
@@ -103,6 +105,8 @@ class _Inbox:
         self.pose_arrived_s = 0.0
         self.pose_used = True
         self.path: PathIn | None = None
+        #: When ``path`` was computed, on the monotonic clock (its stamp's age taken off).
+        self.path_taken_s = 0.0
         self.commands: list[CommandIn] = []
         self.last_ground_s: float | None = None
         self.last_path_s: float | None = None
@@ -170,6 +174,11 @@ class Onboard:
         #: Poses dropped for a stamp going ``backwards`` or repeated (``duplicate``), stamped in
         #: the ``future``; ``late``: kept but older than the hold timeout when they arrived.
         self.pose_stats = {"backwards": 0, "duplicate": 0, "future": 0, "late": 0}
+        #: Paths dropped for a stamp older than ``path_timeout_s`` (``stale``: e.g. a burst
+        #: queued during a link stall) or in the ``future``; ``used``: taken by the machine.
+        self.path_stats = {"stale": 0, "future": 0, "used": 0}
+        #: Age (ms, by its stamp) of every path the machine took, when it took it.
+        self.path_ages_ms: deque[float] = deque(maxlen=100_000)
 
     # -------------------------------------------------------------- subscriptions
 
@@ -181,18 +190,26 @@ class Onboard:
         self.bus.subscribe("event/collision", self.on_collision, Event)
 
     def pose_time(self, stamp_s: float, arrived_s: float) -> float | None:
-        """When a pose stamped ``stamp_s`` (session clock) was taken, on the monotonic clock.
+        """When a pose (or path) stamped ``stamp_s`` (session clock) was taken, on the
+        monotonic clock.
 
         Its age is the session clock's now minus its stamp (in wall seconds: divided by the sim
         speed), so a pose that arrives late, e.g. a burst queued during a Wi-Fi stall, is as old
-        as its stamp says, not fresh.  Without a running session clock (a sim clock that never
-        ticked) the arrival time is all there is.  None: stamped further in the future than
-        ``pose_future_tolerance_s`` (a clock skew between hosts, or a forged stamp), dropped.
+        as its stamp says, not fresh.  A sim clock's ticks come over the same link: after a
+        stall they arrive in the same burst, as late as the poses, so the latest tick's own lag
+        (our wall clock minus the wall time it was published at; one host, or synchronised
+        ones, as stamps already assume) is added.  Without a running session clock (a sim
+        clock that never ticked) the arrival time is all there is.  None: stamped further in
+        the future than ``pose_future_tolerance_s`` (a clock skew between hosts, or a forged
+        stamp), dropped.
         """
         if not getattr(self.clock, "started", True):
             return arrived_s
         speed = float(getattr(self.clock, "speed", 1.0) or 1.0)
         age_s = (float(self.clock.now()) - stamp_s) / max(speed, 1e-6)
+        tick_wall = float(getattr(self.clock, "wall_time", 0.0) or 0.0)
+        if tick_wall > 0.0:
+            age_s += max(0.0, time.time() - tick_wall)
         if age_s < -self.params.pose_future_tolerance_s:
             return None
         return arrived_s - max(0.0, age_s)
@@ -253,12 +270,31 @@ class Onboard:
             self.link.send_vision(msg.position, msg.orientation, taken_mono_s=taken)
 
     def on_path(self, msg: Path) -> None:
+        now = time.monotonic()
+        taken = self.pose_time(float(msg.stamp), now)
+        limit = self.params.path_timeout_s
+        if taken is None or (limit and now - taken > limit):
+            # A path is only valid for the map and the pose it was planned on: one that
+            # arrives older than the path timeout (queued behind a stalled link, then delivered
+            # in a burst) is never flown.  It still shows the ground is there.
+            kind = "future" if taken is None else "stale"
+            self.path_stats[kind] += 1
+            n = self.path_stats["stale"] + self.path_stats["future"]
+            if n <= 10 or n % 500 == 0:
+                age = "ahead of our clock" if taken is None else f"{now - taken:.2f} s old"
+                log.warning("path/local seq %d dropped: %s (> %g s; %d stale, %d future so "
+                            "far)", msg.seq, age, limit, self.path_stats["stale"],
+                            self.path_stats["future"])
+            with self.inbox.lock:
+                self.inbox.last_ground_s = now
+            return
         path = PathIn(np.array(msg.waypoints, dtype=float).reshape(-1, 3), msg.goal_id,
                       None if msg.yaw_rad is None else np.array(msg.yaw_rad, dtype=float),
                       msg.seq)
         with self.inbox.lock:
             self.inbox.path = path
-            self.inbox.last_ground_s = self.inbox.last_path_s = time.monotonic()
+            self.inbox.path_taken_s = taken
+            self.inbox.last_ground_s = self.inbox.last_path_s = now
 
     def on_cmd(self, msg: MissionCmd) -> None:
         log.info("mission command %s%s", msg.command,
@@ -289,6 +325,9 @@ class Onboard:
                             collision=ib.collision,
                             explore_done=ib.explore_done, explore_goal_id=ib.explore_goal_id,
                             autopilot=autopilot)
+            if ib.path is not None:
+                self.path_stats["used"] += 1
+                self.path_ages_ms.append((time.monotonic() - ib.path_taken_s) * 1e3)
             ib.path = None
             ib.commands.clear()
             ib.collision = None
@@ -427,6 +466,9 @@ class Onboard:
         data = self.stats.summary(1.0 / self.params.loop_rate_hz)
         data["final_state"] = self.state.phase.value
         data.update({f"poses_{k}": v for k, v in self.pose_stats.items()})
+        data.update({f"paths_{k}": v for k, v in self.path_stats.items()})
+        data["path_age_max_ms"] = max(self.path_ages_ms) if self.path_ages_ms else math.nan
+        data["path_age_p99_ms"] = percentile(self.path_ages_ms, 99)
         link_stats = getattr(self.link, "stats", None)
         if link_stats is not None:
             data.update({f"link_{k}": v for k, v in vars(link_stats).items()})

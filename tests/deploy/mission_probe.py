@@ -22,7 +22,7 @@ import numpy as np
 
 from common.bus import Bus
 from common.config import ZenohConfig
-from common.messages import MissionCmd, OnboardState, Path, Pose
+from common.messages import Clock, MissionCmd, OnboardState, Path, Pose
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -41,7 +41,9 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     out = open(a.out, "a", buffering=1)  # noqa: SIM115
     lock = threading.Lock()
-    last = {"state": None, "waypoints_left": None, "pose_t": 0.0}
+    # "clock": the session clock (the world's), which paths are stamped with as the planners
+    # do: the onboard drops a path older than its path timeout.
+    last = {"state": None, "waypoints_left": None, "pose_t": 0.0, "clock": 0.0}
 
     def note(**kw: object) -> None:
         with lock:
@@ -53,6 +55,9 @@ def main(argv: list[str] | None = None) -> int:
         last["waypoints_left"] = msg.waypoints_left
         note(topic="onboard/state", state=msg.state, previous=msg.previous, reason=msg.reason,
              waypoints_left=msg.waypoints_left, armed=msg.armed)
+
+    def on_clock(msg: Clock) -> None:
+        last["clock"] = float(msg.stamp)
 
     def on_pose(msg: Pose) -> None:
         now = time.monotonic()
@@ -66,6 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     with Bus(cfg, vehicle=a.vehicle) as bus:
         bus.subscribe("onboard/state", on_state, OnboardState)
         bus.subscribe("pose/truth", on_pose, Pose)
+        bus.subscribe("clock", on_clock, Clock)
         for svc in ("world", "onboard"):
             bus.wait_alive(svc, timeout_s=a.alive_timeout_s, stop=stop)
             note(event=f"alive {svc}")
@@ -85,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
                 note(event="start sent")
             # The planners stream path/local from take-off on; silence is a failsafe trigger.
             if last["state"] not in (None, "DISARMED", "ARMING"):
-                bus.publish("path/local", Path(stamp=0.0, waypoints=wps, source="local",
+                bus.publish("path/local", Path(stamp=last["clock"], waypoints=wps, source="local",
                                                goal_id=1, seq=seq))
                 seq += 1
             if last["state"] == "FLIGHT":
@@ -98,7 +104,8 @@ def main(argv: list[str] | None = None) -> int:
         # Keep the link busy like the ground planners would, and keep recording.
         while not stop.wait(0.5) and time.monotonic() < deadline:
             if last["state"] not in (None, "DISARMED", "LANDED"):
-                bus.publish("path/local", Path(stamp=0.0, waypoints=wps[-1:], source="local",
+                bus.publish("path/local", Path(stamp=last["clock"], waypoints=wps[-1:],
+                                               source="local",
                                                goal_id=1, seq=seq))
                 seq += 1
     note(event="down")

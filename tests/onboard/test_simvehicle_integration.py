@@ -53,6 +53,8 @@ class SimWorld:
         self.sim = world.SimVehicle(vp, (0.0, 0.0, 0.0), start_yaw, mavlink=True)
         self.bus = bus
         self.pose_on = True
+        #: The session clock's time last published (sim seconds).
+        self.now_s = 0.0
         self.truth: list[tuple[float, np.ndarray, str]] = []
         self.setpoints: list[tuple[float, np.ndarray]] = []
         self.lands: list[float] = []
@@ -86,6 +88,7 @@ class SimWorld:
             if k % 2 == 0:
                 now = time.monotonic()
                 self.truth.append((now, st.position.copy(), str(st.mode)))
+                self.now_s = t_sim + dt
                 self.bus.publish("clock", Clock(stamp=t_sim + dt, wall_time=time.time()))
                 if self.pose_on:
                     self.bus.publish("pose/truth", Pose(
@@ -140,11 +143,13 @@ def mission(request, zenoh_endpoint, udp_port) -> Iterator[Any]:
         assert not errors, errors
 
 
-def _publisher(ground: Bus, path: np.ndarray, done: bool, stop: threading.Event) -> None:
+def _publisher(ground: Bus, path: np.ndarray, done: bool, stop: threading.Event,
+               simw: SimWorld) -> None:
     k = 0
     while not stop.wait(0.5):  # the local planner republishes path/local at 2 Hz
-        ground.publish("path/local", Path(stamp=0.0, waypoints=path, source="local", goal_id=1,
-                                          seq=k))
+        # Stamped on the session clock, as the planners do: the onboard drops stale paths.
+        ground.publish("path/local", Path(stamp=simw.now_s, waypoints=path, source="local",
+                                          goal_id=1, seq=k))
         if done:
             ground.publish("explore/status", ExploreStatus(stamp=0.0, coverage=1.0,
                                                            candidates=0, done=True, goal_id=1,
@@ -169,7 +174,7 @@ def _transitions(states: list[OnboardState]) -> list[str]:
 def test_square_mission_against_simvehicle(mission) -> None:
     ground, simw, states = mission
     stop = threading.Event()
-    pub = threading.Thread(target=_publisher, args=(ground, SQUARE, True, stop), daemon=True)
+    pub = threading.Thread(target=_publisher, args=(ground, SQUARE, True, stop, simw), daemon=True)
     pub.start()
     try:
         _start(ground, states)
@@ -202,7 +207,7 @@ def test_pose_loss_in_flight_measured_at_the_autopilot(mission) -> None:
     ground, simw, states = mission
     stop = threading.Event()
     far = np.array([[6.0, 0.0, 1.5]])
-    pub = threading.Thread(target=_publisher, args=(ground, far, False, stop), daemon=True)
+    pub = threading.Thread(target=_publisher, args=(ground, far, False, stop, simw), daemon=True)
     pub.start()
     try:
         _start(ground, states)
@@ -243,7 +248,7 @@ def test_vision_forwarding_feeds_the_autopilot(mission) -> None:
     assert dq > 0.9999
     stop = threading.Event()
     pub = threading.Thread(target=_publisher, args=(ground, np.array([[0.5, 0.0, 1.5]]), False,
-                                                    stop), daemon=True)
+                                                    stop, simw), daemon=True)
     pub.start()
     try:
         _start(ground, states)
