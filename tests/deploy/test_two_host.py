@@ -140,6 +140,77 @@ def test_messages_cross_link_and_cut_is_detected(tmp_path: Path) -> None:
             _wait(lambda: msgs() > before + 20, 60, "messages after restoring the link", *logs)
 
 
+PROXY = REPO / "tests" / "link_proxy.py"
+
+
+@needs_netns
+@pytest.mark.slow
+def test_link_faults_through_the_proxy_across_hosts(tmp_path: Path) -> None:
+    """The link-fault proxy on the onboard host, in front of its Zenoh client: a delayed link
+    still carries every message in order, a 3 s stall (within Zenoh's 10 s lease) loses no
+    session, and a reset is followed by a reconnect through the proxy."""
+    sys.path.insert(0, str(PROXY.parent))
+    from link_proxy import command  # type: ignore[import-not-found]
+
+    sub_log = tmp_path / "onboard-sub.log"
+    logs = [tmp_path / "router.log", tmp_path / "pub.log", tmp_path / "proxy.log", sub_log]
+    ctl = str(tmp_path / "link.sock")  # a Unix socket: reachable from any namespace
+    with netns.TwoHosts() as hosts:
+        port = _port()
+        router = f"tcp/{hosts.ground_ip()}:{port}"
+        py = sys.executable
+        with logs[0].open("w") as r_out, logs[1].open("w") as p_out, \
+                logs[2].open("w") as x_out:
+            hosts.popen("ground", [py, str(NODE), "router", "--listen", router,
+                                   "--lease-ms", "10000"], stdout=r_out, stderr=r_out,
+                        env=_env())
+            hosts.popen("onboard", [py, str(PROXY), "--listen", "127.0.0.1:7447",
+                                    "--upstream", f"{hosts.ground_ip()}:{port}",
+                                    "--control", ctl], stdout=x_out, stderr=x_out, env=_env())
+            time.sleep(0.5)
+            hosts.popen("ground", [py, str(NODE), "pub", "--connect", router, "--lease-ms",
+                                   "10000"], stdout=p_out, stderr=p_out, env=_env())
+            hosts.popen("onboard", [py, str(NODE), "sub", "--connect", "tcp/127.0.0.1:7447",
+                                    "--lease-ms", "10000", "--out", str(sub_log)],
+                        stdout=p_out, stderr=p_out, env=_env())
+
+            def msgs() -> list[tuple[float, int]]:
+                return [(t, int(e.split()[1])) for t, e in _lines(sub_log)
+                        if e.startswith("msg ")]
+
+            _wait(lambda: len(msgs()) >= 40, 60, "40 messages through the proxy", *logs)
+            _wait(lambda: Path(ctl).exists(), 10, "the proxy's control socket", *logs)
+
+            # 300 ms +- 100 ms: the messages keep coming, in order.
+            assert command(ctl, "delay 0.3 0.1")["delay_s"] == 0.3
+            n0 = len(msgs())
+            _wait(lambda: len(msgs()) >= n0 + 40, 60, "messages on the delayed link", *logs)
+            seq = [n for _, n in msgs()]
+            assert seq == sorted(seq), "reordered on a delayed link"
+
+            # A 3 s stall: nothing arrives, the session survives (no liveliness loss), and
+            # the messages resume when the link does.
+            command(ctl, "stall")
+            time.sleep(0.8)  # what was already due when the stall began
+            n_stall = len(msgs())
+            time.sleep(2.2)
+            assert len(msgs()) == n_stall, "messages crossed a stalled link"
+            command(ctl, "resume")
+            _wait(lambda: len(msgs()) > n_stall + 20, 60, "messages after the stall", *logs)
+            assert not any(e.startswith("lost ") for _, e in _lines(sub_log))
+            stats = command(ctl, "stats")
+            # One session through the proxy, never re-opened: the stall was survived, not healed.
+            assert stats["accepted"] >= 1 and stats["resets"] == 0, stats
+
+            # A reset: the client's connection dies, it reconnects through the proxy.
+            command(ctl, "clear")
+            assert command(ctl, "reset")["reset"] >= 1
+            n_reset = len(msgs())
+            _wait(lambda: command(ctl, "stats")["accepted"] >= stats["accepted"] + 1, 60,
+                  "a reconnect through the proxy", *logs)
+            _wait(lambda: len(msgs()) > n_reset + 20, 60, "messages after the reset", *logs)
+
+
 def _importable(module: str) -> str | None:
     try:
         importlib.import_module(module)

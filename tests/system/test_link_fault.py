@@ -105,7 +105,11 @@ def test_delay_then_stall_on_the_onboard_link_holds_and_resumes(tmp_path: Path, 
             f"services.onboard.params.connection=udpin:127.0.0.1:{remote}",
             "services.explorer.params.world_size_m=[8.0, 8.0]",
             f"services.mapper.params.data_dir={tmp_path / 'mapper'}",
-            f"services.onboard.params.path_timeout_s={PATH_TIMEOUT_S}"]
+            f"services.onboard.params.path_timeout_s={PATH_TIMEOUT_S}",
+            # The subject is the Zenoh link, not CPU starvation: on a shared 2-core machine the
+            # world (autopilot) was seen to miss its heartbeats for 3 s (RTF 0.3), which lands
+            # the vehicle by design.  Give the MAVLink side more slack than the default 3 s.
+            "services.onboard.params.heartbeat_timeout_s=8.0"]
     set_args = [x for s in sets for x in ("--set", s)]
     stats = tmp_path / "onboard-stats.json"
     procs: dict[str, subprocess.Popen[bytes]] = {}
@@ -124,7 +128,9 @@ def test_delay_then_stall_on_the_onboard_link_holds_and_resumes(tmp_path: Path, 
         observer = Observer(router)
         with LinkProxy(("127.0.0.1", port), seed=16) as link:
             for svc in GROUND:
-                extra = ["--speed", "2"] if svc == "world" else []
+                # Real time: the autopilot's offboard-loss timeout (3 s of sim time) stays 3 s
+                # of wall time when the onboard process is starved for a moment.
+                extra = ["--speed", "1"] if svc == "world" else []
                 start(svc, _cli(svc, "--profile", "sim", "--mode", "client", "--connect",
                                 router, *set_args, *extra))
             start("onboard", _cli("onboard", "--profile", "sim", "--mode", "client",
@@ -204,7 +210,8 @@ def test_delay_then_stall_on_the_onboard_link_holds_and_resumes(tmp_path: Path, 
     # paths younger than its path timeout (ages by their stamps, at the tick that took them).
     st = json.loads(stats.read_text())
     assert st["paths_used"] > 10, st
-    assert st["path_age_max_ms"] <= PATH_TIMEOUT_S * 1e3, st
+    # Checked on arrival; taken by the next 20 ms tick (100 ms: a tick late under load).
+    assert st["path_age_max_ms"] <= PATH_TIMEOUT_S * 1e3 + 100.0, st
     assert st["paths_stale"] >= 1, st
     print(json.dumps({"path_age_max_ms": st["path_age_max_ms"],
                       "path_age_p99_ms": st["path_age_p99_ms"],
