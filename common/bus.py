@@ -353,7 +353,7 @@ class Bus:
                 # Still in zenoh.open (a handshake stuck on a stalled link): give it up; should
                 # it succeed later, its session is closed.
                 attempt.abandon()
-                last_error = f"no answer within {self.cfg.timeout_s} s"
+                last_error = "the session handshake did not finish"
             else:
                 last_error = _short_error(attempt.error)
             now = time.monotonic()
@@ -366,9 +366,10 @@ class Bus:
                     f"{last_error})")
             if now >= next_log:
                 if attempts == 1:
-                    log.warning("no Zenoh router at %s yet (%s): retrying every %g s up to "
-                                "%g s, %s", where, last_error, BACKOFF_FIRST_S, BACKOFF_MAX_S,
-                                "forever" if limit is None else f"for {limit:g} s")
+                    log.warning("no Zenoh router at %s yet (%s): retrying, %g s apart "
+                                "doubling to %g s, %s", where, last_error, BACKOFF_FIRST_S,
+                                BACKOFF_MAX_S,
+                                "until it answers" if limit is None else f"for {limit:g} s")
                 else:
                     log.warning("still no Zenoh router at %s after %.0f s (%d attempts; %s)",
                                 where, now - started, attempts, last_error)

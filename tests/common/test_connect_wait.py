@@ -155,3 +155,20 @@ def test_waiting_client_connects_to_a_late_router_in_process(zenoh_endpoint) -> 
         b = got["bus"]
         assert isinstance(b, Bus)
         b.close()
+
+
+def test_a_handshake_stuck_on_a_stalled_link_is_given_up(zenoh_endpoint) -> None:
+    from link_proxy import LinkProxy  # type: ignore[import-not-found]
+
+    host, port = zenoh_endpoint.removeprefix("tcp/").rsplit(":", 1)
+    with Router([zenoh_endpoint]), LinkProxy((host, int(port))) as link:
+        link.stall()  # TCP connects, the Zenoh handshake never completes
+        cfg = ZenohConfig(mode="client", connect=[link.endpoint], connect_timeout_s=2.0,
+                          timeout_s=1.0)
+        t0 = time.monotonic()
+        with pytest.raises(BusTimeout, match=f"no Zenoh router reachable at {link.endpoint}"):
+            Bus(cfg).open(wait=True)
+        assert time.monotonic() - t0 < 30
+        link.resume()
+        with Bus(cfg.model_copy(update={"connect_timeout_s": 30.0})).open(wait=True) as b:
+            assert b.session is not None
