@@ -66,9 +66,11 @@ def main(argv: list[str] | None = None) -> int:
             note(topic="pose/truth", position=list(map(float, msg.position)))
 
     wps = np.array([[float(v) for v in p.split(",")] for p in a.waypoints.split(";")])
-    cfg = ZenohConfig(mode="client", connect=[a.connect], timeout_s=30.0)
+    # Started beside the router: wait for it like the services do (a single attempt lost the
+    # race on a loaded machine).
+    cfg = ZenohConfig(mode="client", connect=[a.connect], timeout_s=30.0, connect_timeout_s=60.0)
     deadline = time.monotonic() + a.max_s
-    with Bus(cfg, vehicle=a.vehicle) as bus:
+    with Bus(cfg, vehicle=a.vehicle).open(wait=True, stop=stop) as bus:
         bus.subscribe("onboard/state", on_state, OnboardState)
         bus.subscribe("pose/truth", on_pose, Pose)
         bus.subscribe("clock", on_clock, Clock)
