@@ -91,6 +91,10 @@ def test_clean_link_passes_every_byte_in_order(proxy: LinkProxy) -> None:
         got = _recv_exactly(c, len(payload))
         sender.join(10)
     assert got == payload
+    # The writer counts a chunk after sending it: the reader may have it first.
+    deadline = time.monotonic() + 10
+    while proxy.stats.bytes_down < len(payload) and time.monotonic() < deadline:
+        time.sleep(0.01)
     assert proxy.stats.bytes_up == proxy.stats.bytes_down == len(payload)
 
 
@@ -190,12 +194,16 @@ def test_upstream_down_refuses_the_client() -> None:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         dead = s.getsockname()[:2]  # bound, never listening: connections are refused
-        with LinkProxy(dead) as p, _client(p) as c:
-            c.settimeout(10)
+        with LinkProxy(dead) as p:
+            # The proxy accepts, fails to reach upstream and resets: the client sees the reset
+            # on connect or on its first read, or an orderly close.
             try:
-                assert c.recv(1) == b""
+                with _client(p) as c:
+                    c.settimeout(10)
+                    assert c.recv(1) == b""
             except ConnectionResetError:
                 pass
+            assert p.connections == 0
 
 
 def test_control_socket_of_a_proxy_process(echo: Echo, tmp_path: Path) -> None:
