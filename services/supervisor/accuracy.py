@@ -209,6 +209,8 @@ class _Reposed:
 
     def __init__(self, rec: Any, scan: Any) -> None:
         self.log_time_s = rec.log_time_s
+        # The mapper's replay windows scans by their publish time (the recorded stamp).
+        self.publish_time_s = rec.publish_time_s
         self._scan = scan
 
     def message(self) -> Any:
