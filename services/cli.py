@@ -1,5 +1,5 @@
 """The ``flexhil`` command: one subcommand per service, plus config, topics, bench, router,
-status, up, demo, mission, record, replay.
+status, up, demo, mission, record, replay, view.
 
 The services come from the registry (``services/registry.py``): each spec names its typer app,
 imported here; a spec that is not built, or whose app cannot be imported, becomes a command that
@@ -392,6 +392,8 @@ _mount_optional("services.supervisor.cli", "evaluate",
                 "Judge a run's estimated trajectory and map against truth (evo).")
 _mount_optional("services.supervisor.cli", "replay",
                 "Replay an MCAP recording on the bus, or one service offline.")
+_mount_optional("services.supervisor.cli", "view",
+                "Live 3D view of the flight in a browser (rerun, offline).")
 
 
 def main() -> None:

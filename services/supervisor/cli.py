@@ -1,5 +1,5 @@
-"""CLI of the supervisor: ``flexhil up``, ``demo``, ``mission``, ``record``, ``replay`` and
-``evaluate``."""
+"""CLI of the supervisor: ``flexhil up``, ``demo``, ``mission``, ``record``, ``replay``,
+``evaluate`` and ``view``."""
 
 from __future__ import annotations
 
@@ -542,3 +542,112 @@ def evaluate(
         return
     console.print_json(json.dumps(m))
     console.print(f"plot: {Path(run_dir) / 'evaluation.png'}")
+
+
+# ---------------------------------------------------------------------------- view
+
+
+def view(
+    recording: Annotated[Path | None, typer.Option(
+        "--recording", help="draw this flight.mcap instead of the live bus")] = None,
+    port: Annotated[int, typer.Option(
+        "--port", help="HTTP port of the web viewer (0: a free one)")] = 9090,
+    grpc_port: Annotated[int, typer.Option(
+        "--grpc-port", help="port of the Rerun Relay the page streams from (0: a free one)")]
+        = 9876,
+    bind: Annotated[str, typer.Option(
+        "--bind", help="address to listen on (0.0.0.0: also other machines)")] = "127.0.0.1",
+    save: Annotated[Path | None, typer.Option(
+        "--save", help="also write what is drawn to this .rrd file (rerun opens it)")] = None,
+    no_serve: Annotated[bool, typer.Option(
+        "--no-serve", help="do not serve a page (with --save: convert a recording)")] = False,
+    speed: Annotated[float, typer.Option(
+        "--speed", help="with --recording: K times the recorded rate (0: at once)")] = 0.0,
+    memory_limit: Annotated[str, typer.Option(
+        "--memory-limit", help="what the relay keeps for late viewers (e.g. 1GiB, 25%)")]
+        = "1GiB",
+    tile_m: Annotated[float, typer.Option(
+        "--tile-m", help="map tile edge, m: a map delta resends the tiles it touches")] = 2.0,
+    z_range: Annotated[tuple[float, float], typer.Option(
+        "--z-range", help="heights (m) at the ends of the map's colour ramp")] = (0.0, 6.0),
+    open_browser: Annotated[bool, typer.Option(
+        "--open", help="open the page in this machine's browser")] = False,
+    profile: ProfileOpt = "sim",
+    sets: SetOpt = None,
+    vehicle: VehicleOpt = None,
+    mode: ModeOpt = None,
+    connect: ConnectOpt = None,
+    duration_s: Annotated[float | None, typer.Option(
+        "--duration", help="stop after this many seconds (default: until Ctrl-C/SIGTERM)")]
+        = None,
+    log_level: LogLevelOpt = "WARNING",
+) -> None:
+    """Live 3D view in the browser (rerun's web viewer, offline): map, vehicle, scan, paths."""
+    import threading
+    import webbrowser
+
+    setup_logging(log_level)
+    try:
+        from services.supervisor.core.view import ViewModel, ViewParams
+        from services.supervisor.view import (
+            BusFeed,
+            RerunSink,
+            feed_recording,
+            open_recording,
+            pose_topic_of,
+        )
+    except ImportError as exc:
+        fail(f"view needs the ground extra ({exc}): pip install 'flexhil[ground]'", 3)
+        return
+    if no_serve and save is None:
+        fail("--no-serve needs --save FILE.rrd", 2)
+    stop = threading.Event()
+    install_stop_signals(stop)
+    try:
+        from common.config import load_profile
+
+        prof = load_profile(profile, sets=sets or [])
+        reader = open_recording(recording) if recording is not None else None
+        pose_topic = (pose_topic_of(reader.info.profile, f"pose/{prof.pose_source}")
+                      if reader is not None else f"pose/{prof.pose_source}")
+        model = ViewModel(ViewParams(pose_topic=pose_topic, tile_m=tile_m,
+                                     z_range_m=(float(z_range[0]), float(z_range[1]))))
+        sink = RerunSink(serve=not no_serve, bind_ip=bind, web_port=port, grpc_port=grpc_port,
+                         memory_limit=memory_limit, save=save)
+        if sink.url:
+            # One line a script (or flexhil up --view) can find: the page to open.
+            console.print(f"view: {sink.url}")
+            if open_browser:
+                webbrowser.open(sink.url)
+        deadline = time.monotonic() + duration_s if duration_s else float("inf")
+        if reader is not None:
+            stats = feed_recording(reader, model, sink, speed=speed, stop=stop)
+            console.print(f"drew {sum(stats['received'].values())} messages of {recording}: "
+                          f"{stats['map_occupied_cells']} occupied cells in "
+                          f"{stats['map_tiles']} tiles")
+            while not no_serve and not stop.wait(0.2) and time.monotonic() < deadline:
+                pass
+        else:
+            from common.bus import Bus
+            from common.runtime import secured_zenoh, zenoh_with_overrides
+
+            # Under mtls the view speaks as the supervisor: it subscribes and asks for `map`.
+            zcfg = secured_zenoh(prof, zenoh_with_overrides(prof.zenoh, mode, connect),
+                                 "supervisor", vehicle)
+            with Bus(zcfg, vehicle=vehicle or prof.vehicle) as bus:
+                feed = BusFeed(bus, model, sink).start()
+                try:
+                    while not stop.wait(0.2) and time.monotonic() < deadline:
+                        pass
+                finally:
+                    stats = feed.stop()
+            console.print(f"drew {sum(stats['received'].values())} messages; map updates "
+                          f"{stats['map_update_bytes_p50']} B p50, CPU "
+                          f"{stats['cpu_percent_of_core']:.1f} % of a core")
+        sink.close()
+    except ConfigError as exc:
+        fail(str(exc), 2)
+        return
+    except FlexhilError as exc:
+        fail(str(exc), 1)
+        return
