@@ -651,3 +651,4 @@ def view(
     except FlexhilError as exc:
         fail(str(exc), 1)
         return
+    console.print_json(json.dumps(stats))
