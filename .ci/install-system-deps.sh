@@ -5,6 +5,8 @@
 #   Docker engine   the image and compose tests: docker.io (dockerd), docker-compose (the compose
 #                   client, unless `docker compose` works), mmdebstrap (the base image when no
 #                   registry serves python:3.11-slim); dockerd is started when not running.
+#   chromium        the live view's browser test (tests/supervisor/test_view.py): Debian's
+#                   package, run headless with SwiftShader's software WebGL
 # `python3 dev.py test` runs this first.  Idempotent: apt only for what is missing, dockerd only
 # when `docker info` fails.  Without root (or passwordless sudo) or apt it installs nothing, says
 # what is missing, and the tests needing it skip naming this script.
@@ -19,6 +21,7 @@ have ip /usr/sbin/ip || need+=(iproute2)
 have setsid /usr/bin/setsid || need+=(util-linux)
 have dockerd /usr/sbin/dockerd || need+=(docker.io)
 have mmdebstrap /usr/bin/mmdebstrap || need+=(mmdebstrap)
+have chromium /usr/bin/chromium || need+=(chromium)
 if ! { docker compose version >/dev/null 2>&1 || command -v docker-compose >/dev/null 2>&1; }; then
   need+=(docker-compose)
 fi

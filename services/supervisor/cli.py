@@ -35,6 +35,10 @@ SpeedOpt = Annotated[float | None, typer.Option(
     "--speed", help="sim profiles: run the world K times faster than real time")]
 NoRecordOpt = Annotated[bool, typer.Option(
     "--no-record", help="do not record the bus into <run dir>/flight.mcap")]
+ViewOpt = Annotated[bool, typer.Option(
+    "--view", help="also serve the live 3D view (flexhil view) and print its address")]
+ViewPortOpt = Annotated[int, typer.Option(
+    "--view-port", help="with --view: HTTP port of the page (0: a free one)")]
 SigningOpt = Annotated[bool | None, typer.Option(
     "--mavlink-signing/--no-mavlink-signing", help="MAVLink 2 signing between the onboard and "
     "the autopilot (default: the profile's mavlink_signing.enabled, on in hil, hil-slam and "
@@ -72,6 +76,17 @@ def _security_sets(mode: str | None) -> list[str]:
     return [f"security.mode={mode}"]
 
 
+_shown_views: set[str] = set()
+
+
+def _show_view(sup: Supervisor) -> None:
+    """Print the live view's address once, when it serves (flexhil up/demo --view)."""
+    url = sup.view_url
+    if url and url not in _shown_views:
+        _shown_views.add(url)
+        console.print(f"live view: [bold]{url}[/]")
+
+
 class StatusTableUI:
     """Live status table of ``flexhil up``: service, alive, rates, restarts, last error."""
 
@@ -81,6 +96,7 @@ class StatusTableUI:
             self.live.start()
 
     def update(self, sup: Supervisor, rec: Recorder) -> None:
+        _show_view(sup)
         if not self.live:
             return
         t = Table(title=f"flexhil up — profile {sup.profile.name}, mission: "
@@ -139,6 +155,7 @@ class LogUI:
         self._alive: tuple[str, ...] = ()
 
     def update(self, sup: Supervisor, rec: Recorder) -> None:
+        _show_view(sup)
         now = time.monotonic()
         alive = tuple(c.name for c in sup.children.values() if c.alive)
         state = sup.mission.last_state
@@ -168,6 +185,7 @@ class ProgressUI:
         self.progress.start()
 
     def update(self, sup: Supervisor, rec: Recorder) -> None:
+        _show_view(sup)
         info = progress_info(sup.profile.clock, rec.rec.sim_time_s, rec.rec.first_stamp_s,
                              time.monotonic() - self.t0, sup.mission.coverage,
                              sup.mission.last_state)
@@ -194,8 +212,9 @@ def _router_for(router: str | None, prof_connect: list[str]) -> str:
 
 def _run(profile: str, sets: list[str], router: str | None, run_dir: Path | None,
          speed: float | None, until: str, max_wall_s: float, ui_kind: str, log_level: str,
-         record: bool = True) -> MissionResult:
-    sup, out = _supervisor(profile, sets, router, run_dir, speed, log_level, record)
+         record: bool = True, view_port: int | None = None) -> MissionResult:
+    sup, out = _supervisor(profile, sets, router, run_dir, speed, log_level, record,
+                           view_port=view_port)
     interactive = console.is_terminal
     ui = StatusTableUI(interactive) if ui_kind == "table" else ProgressUI(True)
     return run_mission(sup, out, ui=ui, max_wall_s=max_wall_s, until=until)
@@ -203,7 +222,8 @@ def _run(profile: str, sets: list[str], router: str | None, run_dir: Path | None
 
 def _supervisor(profile: str, sets: list[str], router: str | None, run_dir: Path | None,
                 speed: float | None, log_level: str, record: bool = True, spawn: bool = True,
-                start_timeout_s: float = 60.0) -> tuple[Supervisor, Path]:
+                start_timeout_s: float = 60.0,
+                view_port: int | None = None) -> tuple[Supervisor, Path]:
     from common.config import load_profile
 
     setup_logging(log_level)
@@ -222,7 +242,10 @@ def _supervisor(profile: str, sets: list[str], router: str | None, run_dir: Path
         router or (prof.zenoh.connect[0] if prof.zenoh.connect else "tcp/127.0.0.1:7447"))
     sup = Supervisor(profile, router_listen=endpoint, run_dir=out, sets=sets, extra_args=extra,
                      record=out / "flight.mcap" if record else None, spawn=spawn,
-                     start_timeout_s=start_timeout_s)
+                     start_timeout_s=start_timeout_s,
+                     # The relay's port is free-picked: only the page's is the user's to choose.
+                     view=None if view_port is None else ["--port", str(view_port),
+                                                          "--grpc-port", "0"])
     install_stop_signals(sup.stop)
     return sup, out
 
@@ -281,6 +304,8 @@ def up(
         = "forever",
     max_wall_s: Annotated[float, typer.Option("--max-wall-s", help="wall-time limit")] = 86400.0,
     no_record: NoRecordOpt = False,
+    view: ViewOpt = False,
+    view_port: ViewPortOpt = 9090,
     mavlink_signing: SigningOpt = None,
     security_mode: SecurityOpt = None,
     log_level: LogLevelOpt = "WARNING",
@@ -292,7 +317,8 @@ def up(
     try:
         res = _run(profile, [*_signing_sets(sets or [], mavlink_signing),
                              *_security_sets(security_mode)], router, run_dir, speed,
-                   until, max_wall_s, "table", log_level, record=not no_record)
+                   until, max_wall_s, "table", log_level, record=not no_record,
+                   view_port=view_port if view else None)
     except ConfigError as exc:
         fail(str(exc), 2)
         return
@@ -365,6 +391,8 @@ def demo(
     speed: SpeedOpt = None,
     max_wall_s: Annotated[float, typer.Option("--max-wall-s", help="wall-time limit")] = 600.0,
     no_record: NoRecordOpt = False,
+    view: ViewOpt = False,
+    view_port: ViewPortOpt = 9090,
     mavlink_signing: SigningOpt = None,
     security_mode: SecurityOpt = None,
     log_level: LogLevelOpt = "WARNING",
@@ -375,7 +403,8 @@ def demo(
         if speed is None:
             speed = _demo_speed(profile, sets)
         res = _run(profile, sets, router, run_dir, speed, "landed", max_wall_s,
-                   "progress", log_level, record=not no_record)
+                   "progress", log_level, record=not no_record,
+                   view_port=view_port if view else None)
     except ConfigError as exc:
         fail(str(exc), 2)
         return

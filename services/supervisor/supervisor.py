@@ -152,6 +152,10 @@ class Supervisor:
         Record the bus into this MCAP file (``flexhil record`` as a child process, started
         before the services and stopped after them, so it sees every message); None: no
         recording.
+    view
+        Start ``flexhil view`` as a child process with these extra arguments (e.g.
+        ``["--port", "9090"]``), before the services so it sees the map's first dump; None:
+        no view.  :attr:`view_url` is the page to open once it serves.
     spawn
         True: run the router in-process and start the services as child processes.  False:
         the services and the router run elsewhere; ``router_listen`` is then the endpoint to
@@ -172,6 +176,7 @@ class Supervisor:
         env: dict[str, str] | None = None,
         record: Path | None = None,
         spawn: bool = True,
+        view: Sequence[str] | None = None,
     ) -> None:
         self.profile: Profile = load_profile(profile, sets=sets)
         self.profile_arg = profile
@@ -219,6 +224,10 @@ class Supervisor:
         self.recorder_alive = False
         self.spawn = spawn
         self.recorder_stats: dict[str, object] | None = None
+        self.view_args = list(view) if view is not None else None
+        self.viewer: Child | None = None
+        #: The live view's page, once ``flexhil view`` serves it ('' before, or without one).
+        self.view_url = ""
         #: After shutdown: messages per topic the services (and this bus) published, from
         #: their last log lines (topics of a service that did not say are absent).
         self.published: dict[str, int] | None = None
@@ -304,6 +313,8 @@ class Supervisor:
         self.bus.subscribe_raw(self._on_traffic)
         if self.record_path is not None:
             self._start_recorder(self.record_path)
+        if self.view_args is not None:
+            self._start_view(self.view_args)
         if self.spawn:
             for child in self.children.values():
                 self._spawn(child)
@@ -329,6 +340,45 @@ class Supervisor:
         # A recording is an output, not part of the mission: fly without it rather than not.
         log.warning("the recorder did not come up within %.0f s (see %s); flying without "
                     "a recording", timeout_s, self.recorder.log_path)
+
+    def _start_view(self, args: list[str], timeout_s: float = 30.0) -> None:
+        """Start ``flexhil view`` and wait (bounded) for the page's address in its log."""
+        argv = [sys.executable, "-m", "services.cli", "view", "--profile", self.profile_arg,
+                "--mode", "client", "--connect", self.router_listen,
+                "--vehicle", self.profile.vehicle, "--log-level", "INFO", *args]
+        for s in self.sets:
+            argv += ["--set", s]
+        self.viewer = Child("view", argv, self.run_dir / "logs" / "view.log")
+        self._spawn(self.viewer)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and not self.stop.is_set():
+            try:
+                for line in self.viewer.log_path.read_text(errors="replace").splitlines():
+                    if line.startswith("view: http"):
+                        self.view_url = line.split(" ", 1)[1].strip()
+                        return
+            except OSError:
+                pass
+            if not self.viewer.running():
+                break
+            time.sleep(0.1)
+        # A view is for a person watching, not part of the mission: fly without it.
+        log.warning("the view did not come up within %.0f s (see %s); flying without it",
+                    timeout_s, self.viewer.log_path)
+
+    def stop_view(self, grace_s: float = 10.0) -> None:
+        """SIGTERM the view (its page goes); SIGKILL after ``grace_s``."""
+        v = self.viewer
+        if v is None or v.proc is None or not v.running():
+            return
+        try:
+            os.killpg(v.proc.pid, signal.SIGTERM)
+            v.proc.wait(timeout=grace_s)
+        except ProcessLookupError:
+            pass
+        except subprocess.TimeoutExpired:
+            os.killpg(v.proc.pid, signal.SIGKILL)
+            v.proc.wait(timeout=5)
 
     def stop_recorder(self, grace_s: float = 60.0) -> dict[str, object] | None:
         """SIGTERM the recorder (it finishes the file) and return its stats, if any."""
@@ -548,6 +598,7 @@ class Supervisor:
                     pass
                 child.proc.wait(timeout=5)
         self.recorder_stats = self.stop_recorder()
+        self.stop_view()
         self.published = self._published_counts()
         if self.spawn:
             self.close()
