@@ -642,7 +642,8 @@ def view(
         model = ViewModel(ViewParams(pose_topic=pose_topic, tile_m=tile_m,
                                      z_range_m=(float(z_range[0]), float(z_range[1]))))
         sink = RerunSink(serve=not no_serve, bind_ip=bind, web_port=port, grpc_port=grpc_port,
-                         memory_limit=memory_limit, save=save)
+                         memory_limit=memory_limit, save=save,
+                         added_window_s=model.p.added_window_s)
         if sink.url:
             # One line a script (or flexhil up --view) can find: the page to open.
             console.print(f"view: {sink.url}")
@@ -670,8 +671,8 @@ def view(
                         pass
                 finally:
                     stats = feed.stop()
-            console.print(f"drew {sum(stats['received'].values())} messages; map updates "
-                          f"{stats['map_update_bytes_p50']} B p50, CPU "
+            console.print(f"drew {sum(stats['received'].values())} messages; map "
+                          f"{stats['map_bytes_per_update']} B per update, CPU "
                           f"{stats['cpu_percent_of_core']:.1f} % of a core")
         sink.close()
     except ConfigError as exc:

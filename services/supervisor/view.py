@@ -74,12 +74,19 @@ def free_port(bind_ip: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
-def _blueprint() -> Any:
+def _blueprint(added_window_s: float) -> Any:
+    import rerun as rr
     import rerun.blueprint as rrb
 
+    # The map's added layer is drawn over a window of the time line, not latest-at: each
+    # delta logs only its own new cells (see services/supervisor/core/view.py).
+    added = rrb.VisibleTimeRanges([rr.VisibleTimeRange(
+        "stamp", start=rr.TimeRangeBoundary.cursor_relative(seconds=-added_window_s),
+        end=rr.TimeRangeBoundary.cursor_relative())])
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial3DView(name="flight", origin="world"),
+            rrb.Spatial3DView(name="flight", origin="world",
+                              overrides={"world/map/added": [added]}),
             rrb.Vertical(
                 rrb.TextDocumentView(name="status", origin="status"),
                 rrb.TimeSeriesView(name="coverage, candidates, speed", origin="plots"),
@@ -90,7 +97,7 @@ def _blueprint() -> Any:
         ),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
-        rrb.TimePanel(state="collapsed"),
+        rrb.TimePanel(state="collapsed", timeline="stamp"),
     )
 
 
@@ -110,12 +117,14 @@ class RerunSink:
         ``1GiB``, ``25%``); past it the oldest data goes, static data never.
     save
         Also write everything to this ``.rrd`` file (rerun's format; ``rerun FILE`` opens it).
+    added_window_s
+        How much of the time line the map's added layer shows (:class:`ViewParams`).
     """
 
     def __init__(self, serve: bool = True, bind_ip: str = "127.0.0.1",
                  web_port: int = WEB_PORT, grpc_port: int = GRPC_PORT,
                  memory_limit: str = "1GiB", save: Path | None = None,
-                 application_id: str = "flexhil") -> None:
+                 application_id: str = "flexhil", added_window_s: float = 10.0) -> None:
         try:
             import rerun as rr
         except ImportError as exc:
@@ -139,7 +148,7 @@ class RerunSink:
             sinks.append(relay)
         if not sinks:
             raise SupervisorError("flexhil view: nothing to do (neither serving nor saving)")
-        self.rec.set_sinks(*sinks, default_blueprint=_blueprint())
+        self.rec.set_sinks(*sinks, default_blueprint=_blueprint(added_window_s))
         if serve:
             rr.serve_web_viewer(bind_ip=bind_ip, web_port=self.web_port, open_browser=False,
                                 connect_to=self.grpc_uri)
@@ -258,8 +267,12 @@ class ViewStats:
             "map_tiles": len(model.map.tiles),
             "tiles_sent": c.tiles_sent,
             "cells_sent": c.cells_sent,
+            "cells_added": c.cells_added,
+            # Per map/update: what was logged with it (its added cells, tiles come due).
             "map_update_bytes_p50": int(np.percentile(upd, 50)),
             "map_update_bytes_max": int(upd.max()),
+            # Every map byte (tile redraws between deltas too) over the deltas received.
+            "map_bytes_per_update": round(c.map_bytes / max(c.map_updates, 1)),
             "map_full_bytes_now": model.map.occupied * 16,
             "logged": dict(sink.logged),
             "bytes_by_kind": dict(sink.bytes_by_kind),
@@ -300,6 +313,7 @@ class BusFeed:
         self._sub: Any = None
         self._token: Any = None
         self._next_snapshot = 0.0
+        self._last_stamp = 0.0
         self._thread = threading.Thread(target=self._loop, name="view-draw", daemon=True)
 
     def start(self) -> BusFeed:
@@ -337,6 +351,7 @@ class BusFeed:
             self.stats.decode_errors[topic] += 1
             log.debug("not drawn: %s: %s", topic, exc)
             return
+        self._last_stamp = max(self._last_stamp, msg.stamp)
         _draw(topic, msg, self.model, self.sink, self.stats)
 
     def _maybe_snapshot(self) -> None:
@@ -355,7 +370,8 @@ class BusFeed:
         self.sink.log(snap.stamp, self.model.ingest("map", snap))
 
     def stop(self) -> dict[str, Any]:
-        """Stop drawing (what is queued is dropped: a view has no backlog to keep)."""
+        """Stop drawing (what is queued is dropped: a view has no backlog to keep), then draw
+        the tiles still waiting, so a saved ``.rrd`` ends with the whole map."""
         if self._token is not None:
             try:
                 self._token.undeclare()
@@ -369,6 +385,7 @@ class BusFeed:
                 self._sub.undeclare()
             except Exception:  # the session may be closing already
                 pass
+        self.sink.log(self._last_stamp, self.model.flush())
         return self.stats.as_dict(self.model, self.sink)
 
 
@@ -386,6 +403,7 @@ def feed_recording(reader: Any, model: ViewModel, sink: RerunSink, speed: float 
     """
     stats = ViewStats()
     stop = stop or threading.Event()
+    last_stamp = 0.0
     t0_log: float | None = None
     t0_wall = time.monotonic()
     for rec in reader.records():
@@ -403,7 +421,9 @@ def feed_recording(reader: Any, model: ViewModel, sink: RerunSink, speed: float 
             stats.decode_errors[rec.topic] += 1
             log.debug("not drawn: %s: %s", rec.topic, exc)
             continue
+        last_stamp = max(last_stamp, msg.stamp)
         _draw(rec.topic, msg, model, sink, stats)
+    sink.log(last_stamp, model.flush())
     if model.needs_snapshot:
         log.warning("the recording's map deltas have gaps (it began mid-flight): the map "
                     "shows only the cells changed while it recorded")

@@ -28,6 +28,7 @@ import pytest
 from common.bus import Bus, Router
 from common.config import ZenohConfig
 from common.messages import (
+    Clock,
     ExploreStatus,
     Goal,
     MapUpdate,
@@ -152,6 +153,7 @@ class LiveView:
             b.publish("scan", forest_scan(i, x, 0.0))
             for k in range(10):  # 50 Hz poses between scans
                 t = 10.0 + 0.2 * i + 0.02 * k
+                b.publish("clock", Clock(stamp=t, wall_time=time.time()))  # the mapper's time
                 b.publish("pose/truth", Pose(stamp=t, position=(x + 0.04 * k, 0.0, 1.5),
                                              orientation=(0.0, 0.0, 0.0, 1.0),
                                              velocity_mps=(2.0, 0.0, 0.0)))
@@ -245,8 +247,12 @@ def test_the_view_streams_a_real_mappers_map_incrementally(tmp_path: Path) -> No
     assert stats["map_occupied_cells"] > 500
     rows = rrd_rows(lv.rrd)
     _check_stream(rows, updates)
-    # Bytes per map update: the tiles touched, never the whole map after the first dump.
-    assert stats["map_update_bytes_p50"] < stats["map_full_bytes_now"]
+    # Incremental: with each delta only its newly occupied cells went out (the added layer);
+    # tiles followed once dirty for refresh_s.  Far less than the whole map per delta.
+    added = sum(len(r["Boxes3D:centers"]) for r in rows["/world/map/added"])
+    assert added == stats["cells_added"] > 0
+    assert stats["map_update_bytes_p50"] < stats["map_full_bytes_now"] / 4
+    assert stats["map_bytes_per_update"] < stats["map_full_bytes_now"]
 
 
 # Colours the screenshot must show (RGB): two of the height ramp's, the vehicle's body.

@@ -41,9 +41,9 @@ def _centers(ijk: list[tuple[int, int, int]]) -> np.ndarray:
 
 
 def _update(seq: int, occ: list[tuple[int, int, int]], free: list[tuple[int, int, int]] = (),
-            full: bool = False) -> MapUpdate:
+            full: bool = False, stamp: float | None = None) -> MapUpdate:
     cells = list(occ) + list(free)
-    return MapUpdate(stamp=float(seq), resolution_m=RES,
+    return MapUpdate(stamp=float(seq) if stamp is None else stamp, resolution_m=RES,
                      centers=_centers(cells).reshape(-1, 3),
                      states=np.asarray([1] * len(occ) + [-1] * len(free), np.int8),
                      seq=seq, full=full)
@@ -62,30 +62,44 @@ def test_height_colors_run_from_the_low_to_the_high_end_and_clamp() -> None:
     assert not np.array_equal(c[1], c[2])
 
 
-def test_a_delta_resends_only_the_tiles_it_touches() -> None:
-    m = ViewModel(ViewParams(tile_m=2.0))
-    # A first (full) dump with cells in three tiles: (0,0), (1,0) and (-1,-1).
+def test_a_delta_sends_its_new_cells_at_once_and_its_tiles_later() -> None:
+    m = ViewModel(ViewParams(tile_m=2.0, refresh_s=3.0))
+    # A first (full) dump with cells in three tiles, (0,0), (1,0) and (-1,-1): drawn at once.
     first = m.ingest("map/update", _update(1, [(1, 1, 5), (2, 1, 5), (25, 3, 10), (-3, -4, 2)],
                                            full=True))
     assert sorted(e.path for e in first) == sorted(
         tile_path(t) for t in [(0, 0), (1, 0), (-1, -1)])
-    # A delta: one new cell in tile (0,0) and lots of free space elsewhere (not drawn).
-    ents = m.ingest("map/update", _update(2, [(3, 3, 7)], free=[(i, 50, 5) for i in range(40)]))
-    assert [e.path for e in ents] == [tile_path((0, 0))]
-    box = ents[0]
-    assert isinstance(box, Boxes) and len(box.centers) == 3
-    assert box.half_size_m == pytest.approx(RES / 2)
-    # The tile carries every occupied cell it holds, at the voxel centres, coloured by height.
+    # A delta at t=2: one new cell in tile (0,0), one already there, free space elsewhere
+    # (not drawn).  Only the new cell goes out now, in the added layer.
+    ents = m.ingest("map/update", _update(2, [(3, 3, 7), (1, 1, 5)],
+                                          free=[(i, 50, 5) for i in range(40)]))
+    assert [e.path for e in ents] == ["world/map/added"]
+    (added,) = ents
+    assert isinstance(added, Boxes) and added.half_size_m == pytest.approx(RES / 2)
+    assert np.allclose(added.centers, _centers([(3, 3, 7)]))
+    assert np.array_equal(added.colors, height_colors(added.centers[:, 2], 0.0, 6.0))
+    # Any message moves the clock: before refresh_s the tile waits, then it is redrawn whole.
+    pose = Pose(stamp=4.9, position=(0.0, 0.0, 1.0), orientation=(0.0, 0.0, 0.0, 1.0))
+    assert not [e for e in m.ingest("pose/truth", pose) if isinstance(e, Boxes)]
+    pose.stamp = 5.0
+    tiles = [e for e in m.ingest("pose/truth", pose) if isinstance(e, Boxes)]
+    assert [e.path for e in tiles] == [tile_path((0, 0))]
     want = {tuple(np.round(c, 4)) for c in _centers([(1, 1, 5), (2, 1, 5), (3, 3, 7)])}
-    assert {tuple(np.round(c, 4)) for c in box.centers} == want
-    assert np.array_equal(box.colors, height_colors(box.centers[:, 2], 0.0, 6.0))
-    # Cells turning free leave their tile; a tile left empty is sent empty (cleared).
-    ents = _by_path(m.ingest("map/update", _update(3, [], free=[(25, 3, 10), (1, 1, 5)])))
+    assert {tuple(np.round(c, 4)) for c in tiles[0].centers} == want
+    # Cells turning free send nothing new; their tiles are redrawn when due, an emptied one
+    # empty (the shell clears it).
+    assert m.ingest("map/update", _update(3, [], free=[(25, 3, 10), (1, 1, 5)],
+                                          stamp=6.0)) == []
+    ents = _by_path(m.ingest("map/update", _update(4, [], stamp=9.0)))
     assert set(ents) == {tile_path((1, 0)), tile_path((0, 0))}
     assert len(ents[tile_path((1, 0))].centers) == 0
     assert len(ents[tile_path((0, 0))].centers) == 2
-    assert m.map.occupied == 3 and m.counters.map_updates == 3
-    assert not m.needs_snapshot
+    assert m.map.occupied == 3 and m.counters.map_updates == 4
+    assert m.counters.cells_added == 1 and not m.needs_snapshot
+    # Stopping draws what still waits.
+    m.ingest("map/update", _update(5, [(9, 9, 9)], stamp=10.0))
+    assert [e.path for e in m.flush()] == [tile_path((0, 0))]
+    assert m.flush() == []
 
 
 def test_an_update_that_changes_nothing_drawn_sends_nothing() -> None:
@@ -113,7 +127,8 @@ def test_a_seq_gap_asks_for_a_snapshot_which_replaces_the_map() -> None:
     assert not m.needs_snapshot and m.counters.resyncs == 1
     assert len(ents[tile_path((1, 0))].centers) == 1
     assert m.ingest("map/update", _update(6, [(2, 2, 2)])) == []  # already in the snapshot
-    assert m.ingest("map/update", _update(7, [(2, 2, 2)]))  # the next delta applies
+    (added,) = m.ingest("map/update", _update(7, [(2, 2, 2)]))  # the next delta applies
+    assert added.path == "world/map/added"
     assert not m.needs_snapshot
     m.ingest("map/update", _update(9, [(3, 3, 3)]))  # 8 missed
     assert m.needs_snapshot
@@ -122,8 +137,9 @@ def test_a_seq_gap_asks_for_a_snapshot_which_replaces_the_map() -> None:
 def test_map_tiles_survive_float32_centres_and_negative_coordinates() -> None:
     t = MapTiles(tile_m=1.0)
     ijk = [(-1, -1, -1), (-10, 5, 0), (9, -10, 30), (1000, -1000, 7)]
-    t.apply(_centers(ijk), np.ones(len(ijk), np.int8), RES)
-    assert t.occupied == 4
+    changed, added = t.apply(_centers(ijk), np.ones(len(ijk), np.int8), RES)
+    assert t.occupied == 4 and len(changed) == 4
+    assert np.allclose(np.sort(added, axis=0), np.sort(_centers(ijk), axis=0), atol=1e-5)
     got = np.concatenate([t.boxes(k).centers for k in t.tiles])
     assert np.allclose(np.sort(got, axis=0), np.sort(_centers(ijk), axis=0), atol=1e-5)
 

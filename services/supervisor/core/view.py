@@ -18,10 +18,25 @@ Entity paths (the viewer's tree)::
     log                       state changes, events, unreachable goals
     plots/<name>              coverage, candidates, speed over time
 
-The map is incremental: the mapper's ``map/update`` deltas change only some cells, and only the
-tiles holding those cells are sent again (a tile is :attr:`ViewParams.tile_m` square in x, y,
-every height), so a delta costs the size of the tiles it touches, never the whole map.  Free
-cells are not drawn.  All coordinates are world ENU, metres; quaternions ``(x, y, z, w)``.
+The map is sent incrementally, in two layers:
+
+``world/map/added``
+    each ``map/update`` delta's newly occupied cells, and only those, logged at the delta's
+    stamp; the view shows this entity over the last :attr:`ViewParams.added_window_s` of the
+    time line (a per-entity visible time range), so a new trunk appears at once at the cost
+    of its own cells.
+``world/map/tiles/<i>_<j>``
+    the occupied cells of one tile (:attr:`ViewParams.tile_m` square in x, y, every height),
+    latest value wins.  A tile a delta touched is redrawn once it has been dirty for
+    :attr:`ViewParams.refresh_s`, which folds its additions in before they leave the added
+    layer's window and takes out cells that turned free.
+
+Measured on a demo flight, a delta changes ~300 occupied cells scattered over the whole map
+(cells flip at trunk edges): redrawing every touched tile at once would send 60 % of the map
+per delta, the added layer sends those cells only, and the deferred tile redraws bound the
+rest to each dirty tile once per ``refresh_s``.  A full dump (or a snapshot) redraws every tile
+at once.  Free cells are not drawn.  All coordinates are world ENU, metres; quaternions
+``(x, y, z, w)``.
 """
 
 from __future__ import annotations
@@ -228,8 +243,11 @@ class MapTiles:
         return gone
 
     def apply(self, centers: np.ndarray, states: np.ndarray,
-              resolution_m: float) -> list[tuple[int, int]]:
-        """Apply cells whose class changed; returns the tiles whose content changed.
+              resolution_m: float) -> tuple[list[tuple[int, int]], np.ndarray]:
+        """Apply cells whose class changed.
+
+        Returns the tiles whose content changed and the (M, 3) float32 centres of the cells
+        that became occupied (were not before).
 
         Parameters
         ----------
@@ -241,10 +259,11 @@ class MapTiles:
             Voxel edge, m; a change of resolution starts the map afresh.
         """
         changed: set[tuple[int, int]] = set()
+        added: list[np.ndarray] = []
         if resolution_m != self.resolution_m:
             changed.update(self.reset(resolution_m))
         if len(centers) == 0:
-            return sorted(changed)
+            return sorted(changed), np.empty((0, 3), np.float32)
         ijk = self._indices(centers)
         keys = _pack(ijk)
         tiles = self._tile_of(ijk)
@@ -263,23 +282,32 @@ class MapTiles:
                 if not len(add):
                     continue  # free space where nothing was ever occupied: nothing drawn
                 cell = self._tiles[t] = set()
-            before = len(cell)
             rem_l = rem.tolist()
             removed = bool(rem_l) and not cell.isdisjoint(rem_l)
             cell.difference_update(rem_l)
-            cell.update(add.tolist())
-            if removed or len(cell) != before:
+            new = [k for k in add.tolist() if k not in cell]
+            cell.update(new)
+            if new:
+                added.append(np.asarray(new, np.int64))
+            if removed or new:
                 changed.add(t)
-        return sorted(changed)
+        keys_new = np.concatenate(added) if added else np.empty(0, np.int64)
+        return sorted(changed), self.centers_of(keys_new)
+
+    def centers_of(self, keys: np.ndarray) -> np.ndarray:
+        """(N, 3) float32 voxel centres (m) of packed keys."""
+        return ((_unpack(keys) + 0.5) * self.resolution_m).astype(np.float32).reshape(-1, 3)
 
     def boxes(self, tile: tuple[int, int]) -> Boxes:
         """The occupied cells of ``tile`` as boxes (empty when the tile has none)."""
         keys = np.fromiter(self._tiles.get(tile, ()), dtype=np.int64)
         keys.sort()  # a stable order: the same content gives the same bytes
-        centers = ((_unpack(keys) + 0.5) * self.resolution_m).astype(np.float32)
-        colors = height_colors(centers[:, 2], *self.z_range_m)
-        return Boxes(tile_path(tile), centers.reshape(-1, 3), self.resolution_m / 2.0,
-                     colors)
+        return self.as_boxes(tile_path(tile), self.centers_of(keys))
+
+    def as_boxes(self, path: str, centers: np.ndarray) -> Boxes:
+        """Cells at ``centers`` (N, 3) m as boxes of this map's voxel size, coloured by height."""
+        return Boxes(path, centers, self.resolution_m / 2.0,
+                     height_colors(centers[:, 2], *self.z_range_m))
 
 
 def tile_path(tile: tuple[int, int]) -> str:
@@ -301,6 +329,11 @@ class ViewParams:
         moves the vehicle and its trail; the other pose topics are drawn as small markers.
     tile_m
         Map tile edge, m (see :class:`MapTiles`).
+    refresh_s
+        A tile a delta changed is redrawn once it has been dirty this long (session s).
+    added_window_s
+        How far back the view shows ``world/map/added`` (session s); longer than
+        ``refresh_s`` plus the gap between messages, so an addition is drawn until its tile is.
     z_range_m
         Heights at the ends of the colour ramp, m.
     pose_hz, scan_hz, trail_hz
@@ -316,6 +349,8 @@ class ViewParams:
 
     pose_topic: str = "pose/truth"
     tile_m: float = 2.0
+    refresh_s: float = 3.0
+    added_window_s: float = 10.0
     z_range_m: tuple[float, float] = (0.0, 6.0)
     pose_hz: float = 20.0
     scan_hz: float = 2.0
@@ -333,6 +368,9 @@ class ViewCounters:
     map_updates: int = 0
     tiles_sent: int = 0
     cells_sent: int = 0
+    cells_added: int = 0
+    #: Payload bytes of every map entity sent (added layer and tiles; 16 B a cell).
+    map_bytes: int = 0
     scans_drawn: int = 0
     resyncs: int = 0
     by_topic: dict[str, int] = field(default_factory=dict)
@@ -352,6 +390,8 @@ class ViewModel:
         self.map = MapTiles(self.p.tile_m, self.p.z_range_m)
         self.counters = ViewCounters()
         self.needs_snapshot = False
+        #: ``{tile: session stamp since which it waits to be redrawn}``.
+        self._dirty: dict[tuple[int, int], float] = {}
         self._trail: list[tuple[float, float, float]] = []
         self._last: dict[str, float] = {}
         self._state: OnboardState | None = None
@@ -382,6 +422,27 @@ class ViewModel:
             return self._map_update(msg)
         if isinstance(msg, MapSnapshot):
             return self._map_snapshot(msg)
+        # Any message moves the session clock on: dirty tiles come due between map deltas.
+        return self.refresh(msg.stamp) + self._other(topic, msg)
+
+    def refresh(self, stamp: float) -> list[Entity]:
+        """Redraw the tiles dirty for :attr:`ViewParams.refresh_s` at session time ``stamp``
+        (all of them, also those dirty since a later stamp: the clock went back, a new run)."""
+        if not self._dirty:
+            return []
+        due = [t for t, since in self._dirty.items()
+               if stamp - since >= self.p.refresh_s or stamp < since]
+        for t in due:
+            del self._dirty[t]
+        return self._tiles(sorted(due))
+
+    def flush(self) -> list[Entity]:
+        """Redraw every dirty tile now (the end of a recording, a view stopping)."""
+        due = sorted(self._dirty)
+        self._dirty.clear()
+        return self._tiles(due)
+
+    def _other(self, topic: str, msg: Message) -> list[Entity]:
         if isinstance(msg, Pose):
             return self._pose(topic, msg)
         if isinstance(msg, Scan):
@@ -407,15 +468,20 @@ class ViewModel:
             b = self.map.boxes(t)
             self.counters.tiles_sent += 1
             self.counters.cells_sent += len(b.centers)
+            self.counters.map_bytes += b.centers.nbytes + b.colors.nbytes
             out.append(b)
         return out
 
     def _map_update(self, m: MapUpdate) -> list[Entity]:
         self.counters.map_updates += 1
-        changed: set[tuple[int, int]] = set()
         if m.full:
-            changed.update(self.map.reset(m.resolution_m))
-        elif self.map.seq is not None and m.seq <= self.map.seq:
+            # Every tile at once: a full dump replaces what a viewer has.
+            changed = set(self.map.reset(m.resolution_m)) | set(self._dirty)
+            self._dirty.clear()
+            self.map.seq = m.seq
+            changed.update(self.map.apply(m.centers, m.states, m.resolution_m)[0])
+            return self._tiles(sorted(changed))
+        if self.map.seq is not None and m.seq <= self.map.seq:
             return []  # already in the snapshot the map was rebuilt from
         elif self.map.seq is not None and m.seq != self.map.seq + 1:
             # Deltas were missed (a view started mid-flight, or its inbox overflowed): apply
@@ -424,16 +490,25 @@ class ViewModel:
         elif self.map.seq is None:
             self.needs_snapshot = True  # joined mid-flight: the cells before are unknown
         self.map.seq = m.seq
-        changed.update(self.map.apply(m.centers, m.states, m.resolution_m))
-        return self._tiles(sorted(changed))
+        changed, added = self.map.apply(m.centers, m.states, m.resolution_m)
+        for t in changed:
+            self._dirty.setdefault(t, m.stamp)
+        out: list[Entity] = []
+        if len(added):
+            b = self.map.as_boxes("world/map/added", added)
+            self.counters.cells_added += len(added)
+            self.counters.map_bytes += b.centers.nbytes + b.colors.nbytes
+            out.append(b)
+        return out + self.refresh(m.stamp)
 
     def _map_snapshot(self, s: MapSnapshot) -> list[Entity]:
         """Replace the map with a snapshot's occupied cells (free cells are not drawn)."""
         self.counters.resyncs += 1
         self.needs_snapshot = False
-        changed = set(self.map.reset(s.resolution_m))
+        changed = set(self.map.reset(s.resolution_m)) | set(self._dirty)
+        self._dirty.clear()
         changed.update(self.map.apply(s.occupied, np.ones(len(s.occupied), np.int8),
-                                      s.resolution_m))
+                                      s.resolution_m)[0])
         self.map.seq = s.seq
         return self._tiles(sorted(changed))
 
