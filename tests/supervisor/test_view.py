@@ -255,8 +255,9 @@ def test_the_view_streams_a_real_mappers_map_incrementally(tmp_path: Path) -> No
     assert stats["map_bytes_per_update"] < stats["map_full_bytes_now"]
 
 
-# Colours the screenshot must show (RGB): two of the height ramp's, the vehicle's body.
-_MAP_RGB = [(33, 145, 140), (94, 201, 98), (59, 82, 139), (253, 231, 37)]
+# Colours the screenshot must show (RGB): the height ramp's (the ground is its low end, dark
+# purple; trunks run up through blue and teal), the vehicle's body.
+_MAP_RGB = [(68, 1, 84), (59, 82, 139), (33, 145, 140), (94, 201, 98)]
 _VEHICLE_RGB = (255, 0, 200)
 
 
