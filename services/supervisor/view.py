@@ -38,6 +38,7 @@ from common.codec import decode
 from common.errors import BusTimeout, DecodeError, RecordingError, SupervisorError
 from common.messages import MapSnapshot
 from services.supervisor.core.view import (
+    EPOCH_S,
     VEHICLE_RGBA,
     Boxes,
     Entity,
@@ -48,6 +49,7 @@ from services.supervisor.core.view import (
     Scalar,
     Text,
     ViewModel,
+    same_clock,
 )
 
 log = logging.getLogger(__name__)
@@ -58,8 +60,6 @@ VIEW = "view"
 FIFO_SAMPLES = 16384
 #: Sleep of the drawing thread when the channel is empty, s.
 IDLE_S = 0.01
-#: Stamps above this are epoch seconds (wall-clock profiles), below it sim time from 0.
-EPOCH_S = 1e9
 #: Least time between two snapshot requests, s (a mapper that is not up yet is not hammered).
 SNAPSHOT_RETRY_S = 5.0
 #: Default ports: rerun's own (a user who knows rerun finds them where expected).
@@ -155,6 +155,8 @@ class RerunSink:
         #: Payload bytes logged per entity kind (array bytes and text, before rerun's framing).
         self.bytes_by_kind: Counter[str] = Counter()
         self.logged: Counter[str] = Counter()
+        self._first_stamp: float | None = None
+        self._last_stamp = 0.0
         self._log_static()
 
     @property
@@ -179,10 +181,16 @@ class RerunSink:
             vectors=[[0.5, 0.0, 0.0]], colors=[VEHICLE_RGBA], radii=[0.03]), static=True)
 
     def _set_time(self, stamp: float) -> None:
-        if stamp >= EPOCH_S:
-            self.rec.set_time("stamp", timestamp=stamp)
+        # One kind of time line per stream (rerun refuses a timeline changing type): the
+        # first stamp decides; a stamp on the other clock is drawn at the last good one.
+        if self._first_stamp is None:
+            self._first_stamp = stamp
+        if same_clock(self._first_stamp, stamp):
+            self._last_stamp = stamp
+        if self._first_stamp >= EPOCH_S:
+            self.rec.set_time("stamp", timestamp=self._last_stamp)
         else:
-            self.rec.set_time("stamp", duration=stamp)
+            self.rec.set_time("stamp", duration=self._last_stamp)
 
     def log(self, stamp: float, entities: Iterable[Entity]) -> int:
         """Log ``entities`` at session time ``stamp`` (s); returns the payload bytes."""

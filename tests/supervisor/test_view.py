@@ -224,7 +224,7 @@ def _check_stream(rows: dict[str, list[dict[str, Any]]], updates: list[MapUpdate
     # Every height is there: trunks from the ground up to their 4 m.
     assert drawn[:, 2].min() < 0.2 and drawn[:, 2].max() > 3.5
     for path in ("/world/vehicle", "/world/trail", "/world/scan", "/world/path/global",
-                 "/world/path/local", "/world/goal", "/status", "/log", "/plots/coverage",
+                 "/world/path/local", "/world/goal", "/status", "/log", "/plots/coverage_pct",
                  "/world/vehicle/body"):
         assert path in rows, (path, sorted(rows))
     # The vehicle is redrawn at 20 Hz: its last frame is at most one period (0.1 m at 2 m/s)

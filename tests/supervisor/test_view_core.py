@@ -212,7 +212,7 @@ def test_paths_goals_status_and_log() -> None:
     assert "world/goals/unreachable" in ents and ents["log"].level == "WARN"
     ents = m.ingest("explore/status", ExploreStatus(stamp=4.0, coverage=0.42, candidates=7))
     scal = {e.path: e.value for e in ents if isinstance(e, Scalar)}
-    assert scal == {"plots/coverage": 0.42, "plots/candidates": 7.0}
+    assert scal == {"plots/coverage_pct": 42.0, "plots/candidates": 7.0}
     ents = _by_path(m.ingest("onboard/state", OnboardState(
         stamp=4.0, state="FLIGHT", previous="HOVER", armed=True, mode="OFFBOARD",
         waypoint_index=2, waypoints_left=3)))
@@ -226,3 +226,17 @@ def test_paths_goals_status_and_log() -> None:
     assert not any(isinstance(e, LogLine) for e in again)
     (ev,) = m.ingest("event/collision", Event(stamp=5.0, kind="collision", detail="tree 3"))
     assert ev.level == "WARN" and "tree 3" in ev.text
+
+
+def test_a_stamp_on_another_clock_does_not_move_the_time_line() -> None:
+    from common.messages import MissionCmd
+
+    m = ViewModel(ViewParams(refresh_s=3.0))
+    m.ingest("pose/truth", _pose(1.0, 0.0))
+    m.ingest("map/update", _update(1, [(1, 1, 1)], full=True, stamp=1.0))
+    m.ingest("map/update", _update(2, [(2, 2, 2)], stamp=1.5))
+    # The supervisor's wall-clock command in a sim run: logged, but no tile comes due.
+    ents = m.ingest("mission/cmd", MissionCmd(stamp=1.8e9, command="takeoff"))
+    assert [type(e) for e in ents] == [LogLine] and "takeoff" in ents[0].text
+    assert [e.path for e in m.ingest("pose/truth", _pose(4.5, 0.0)) if isinstance(e, Boxes)] \
+        == [tile_path((0, 0))]

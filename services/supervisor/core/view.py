@@ -16,7 +16,7 @@ Entity paths (the viewer's tree)::
     world/pose/<source>       the other pose sources (truth beside an estimate, say)
     status                    a text panel: onboard state, explorer, coverage
     log                       state changes, events, unreachable goals
-    plots/<name>              coverage, candidates, speed over time
+    plots/<name>              coverage (%), candidates, speed (m/s) over time
 
 The map is sent incrementally, in two layers:
 
@@ -55,6 +55,7 @@ from common.messages import (
     MapSnapshot,
     MapUpdate,
     Message,
+    MissionCmd,
     OnboardState,
     Path,
     Pose,
@@ -134,6 +135,20 @@ class LogLine:
 
 
 Entity = Boxes | Points | Lines | Frame | Scalar | Text | LogLine
+
+#: A stamp this much (s) before a dirty tile's means the clock restarted (another run).
+CLOCK_BACK_S = 1.0
+#: Stamps at or above this are epoch seconds (wall-clock profiles); below, sim time from 0.
+EPOCH_S = 1e9
+
+
+def same_clock(first_s: float, stamp_s: float) -> bool:
+    """True if both stamps are on the same kind of clock (both sim time or both epoch).
+
+    A sim run's supervisor stamps its ``mission/cmd`` with wall time: such a stamp must not
+    move a sim time line (nor a wall one be moved by a sim stamp).
+    """
+    return (first_s >= EPOCH_S) == (stamp_s >= EPOCH_S)
 
 #: Colours (RGBA) of the things drawn, chosen apart from the height colormap's blues/yellows.
 VEHICLE_RGBA = (255, 0, 200, 255)
@@ -392,6 +407,7 @@ class ViewModel:
         self.needs_snapshot = False
         #: ``{tile: session stamp since which it waits to be redrawn}``.
         self._dirty: dict[tuple[int, int], float] = {}
+        self._first_stamp: float | None = None
         self._trail: list[tuple[float, float, float]] = []
         self._last: dict[str, float] = {}
         self._state: OnboardState | None = None
@@ -422,16 +438,21 @@ class ViewModel:
             return self._map_update(msg)
         if isinstance(msg, MapSnapshot):
             return self._map_snapshot(msg)
+        if self._first_stamp is None:
+            self._first_stamp = msg.stamp
         # Any message moves the session clock on: dirty tiles come due between map deltas.
-        return self.refresh(msg.stamp) + self._other(topic, msg)
+        due = self.refresh(msg.stamp) if same_clock(self._first_stamp, msg.stamp) else []
+        return due + self._other(topic, msg)
 
     def refresh(self, stamp: float) -> list[Entity]:
         """Redraw the tiles dirty for :attr:`ViewParams.refresh_s` at session time ``stamp``
-        (all of them, also those dirty since a later stamp: the clock went back, a new run)."""
+        (and those dirty since a stamp seconds later: the clock went back, a new run)."""
         if not self._dirty:
             return []
+        # Topics' stamps interleave a little out of order (an IMU sample stamped just before
+        # the delta that came first): only a clock gone back by seconds is a new run.
         due = [t for t, since in self._dirty.items()
-               if stamp - since >= self.p.refresh_s or stamp < since]
+               if stamp - since >= self.p.refresh_s or stamp < since - CLOCK_BACK_S]
         for t in due:
             del self._dirty[t]
         return self._tiles(sorted(due))
@@ -457,6 +478,9 @@ class ViewModel:
             return self._explore_msg(msg)
         if isinstance(msg, OnboardState):
             return self._onboard(msg)
+        if isinstance(msg, MissionCmd):
+            return [LogLine("log", f"mission {msg.command}"
+                            + (f" ({msg.origin})" if msg.origin else ""))]
         if isinstance(msg, Event):
             return [LogLine("log", f"event {msg.kind}: {msg.detail}",
                             "WARN" if msg.kind == "collision" else "INFO")]
@@ -585,7 +609,8 @@ class ViewModel:
 
     def _explore_msg(self, s: ExploreStatus) -> list[Entity]:
         self._explore = s
-        return [Scalar("plots/coverage", float(s.coverage)),
+        # Percent, so it shares the plot's axis with the candidate count.
+        return [Scalar("plots/coverage_pct", 100.0 * float(s.coverage)),
                 Scalar("plots/candidates", float(s.candidates)), self._status()]
 
     def _onboard(self, s: OnboardState) -> list[Entity]:
