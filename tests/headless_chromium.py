@@ -151,9 +151,9 @@ class HeadlessChromium:
             self.pump(0.5)
         return any(needle in line for line in self.console)
 
-    def screenshot(self, path: Path) -> Path:
+    def screenshot(self, path: Path, timeout_s: float = 120.0) -> Path:
         """Save a PNG of the page."""
-        data = self.call("Page.captureScreenshot", {"format": "png"}, timeout_s=60.0)["data"]
+        data = self.call("Page.captureScreenshot", {"format": "png"}, timeout_s=timeout_s)["data"]
         path.write_bytes(base64.b64decode(data))
         return path
 
