@@ -304,3 +304,42 @@ def test_headless_chromium_shows_the_map_and_the_vehicle(tmp_path: Path) -> None
     finally:
         lv.close()
     print(f"screenshot: {shot}")
+
+
+def test_view_of_a_recording_saves_every_entity_without_serving(tmp_path: Path) -> None:
+    """``flexhil view --recording F --no-serve --save X.rrd``: a flight.mcap to rerun's file."""
+    from common.messages import Event, MissionCmd
+    from services.supervisor.flight import FlightWriter
+
+    path = tmp_path / "flight.mcap"
+    w = FlightWriter(path, "uav1", {"profile": {"json": json.dumps({"pose_source": "mocap"})}})
+    cells = np.array([[0.05, 0.05, 0.05], [2.05, 0.05, 1.05], [0.05, 0.05, 3.95]], np.float32)
+    w.write("map/update", MapUpdate(stamp=1.0, resolution_m=0.1, centers=cells,
+                                    states=np.ones(3, np.int8), seq=1, full=True), 1.0)
+    w.write("map/update", MapUpdate(stamp=1.2, resolution_m=0.1, centers=cells[:1],
+                                    states=np.array([-1], np.int8), seq=2), 1.2)
+    for i in range(50):  # mocap: the recorded profile's pose source drives the vehicle
+        w.write("pose/mocap", Pose(stamp=1.0 + 0.1 * i, position=(0.1 * i, 0.0, 1.0),
+                                   orientation=(0.0, 0.0, 0.0, 1.0), source="mocap"),
+                1.0 + 0.1 * i)
+    w.write("mission/cmd", MissionCmd(stamp=1.8e9, command="takeoff"), 1.1)
+    w.write("event/collision", Event(stamp=3.0, kind="collision", detail="tree 1"), 3.0)
+    w.close()
+    rrd = tmp_path / "flight.rrd"
+    res = subprocess.run(_cli("view", "--recording", str(path), "--no-serve", "--save", str(rrd)),
+                         cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    assert "view: http" not in res.stdout  # nothing served
+    stats = json.loads(res.stdout[res.stdout.index("\n{") + 1:])
+    assert stats["map_updates"] == 2 and stats["map_occupied_cells"] == 2
+    rows = rrd_rows(rrd)
+    # The full dump drew two tiles at once; the delta freed a cell, its tile redrawn at the end.
+    tile = rows["/world/map/tiles/0_0"]
+    assert len(tile[0]["Boxes3D:centers"]) == 2 and len(tile[-1]["Boxes3D:centers"]) == 1
+    assert len(rows["/world/map/tiles/1_0"][-1]["Boxes3D:centers"]) == 1
+    assert np.allclose(np.asarray(rows["/world/vehicle"][-1]["Transform3D:translation"]).ravel(),
+                       [4.9, 0.0, 1.0], atol=1e-4)
+    texts = " ".join(str(r["TextLog:text"]) for r in rows["/log"])
+    assert "takeoff" in texts and "tree 1" in texts
+    # One kind of time line: the wall-clock command did not turn the sim one into epoch time.
+    assert "changed type" not in res.stderr
