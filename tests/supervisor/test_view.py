@@ -343,3 +343,27 @@ def test_view_of_a_recording_saves_every_entity_without_serving(tmp_path: Path) 
     assert "takeoff" in texts and "tree 1" in texts
     # One kind of time line: the wall-clock command did not turn the sim one into epoch time.
     assert "changed type" not in res.stderr
+
+
+def test_the_supervisor_starts_the_view_before_the_services_and_stops_it(tmp_path: Path) -> None:
+    """``flexhil up/demo --view``: the view is a child of the supervisor; its page is served
+    (rerun's web viewer from the wheel) while the supervisor runs, and gone after."""
+    import urllib.request
+
+    from tests_support import free_port  # type: ignore[import-not-found]
+
+    from services.supervisor.supervisor import Supervisor
+
+    sup = Supervisor("sim", router_listen=f"tcp/127.0.0.1:{free_port('tcp')}",
+                     run_dir=tmp_path / "run", services=[], drive_mission=False,
+                     view=["--port", "0", "--grpc-port", "0"])
+    try:
+        sup.start()
+        assert sup.view_url.startswith("http://127.0.0.1:"), list((tmp_path / "run").rglob("*"))
+        with urllib.request.urlopen(sup.view_url, timeout=30) as page:
+            html = page.read().decode(errors="replace")
+        assert "rerun" in html.lower() and "wasm" in html.lower()
+        assert sup.bus is not None and sup.bus.wait_alive("view", timeout_s=60.0)
+    finally:
+        sup.shutdown()
+    assert sup.viewer is not None and not sup.viewer.running()
