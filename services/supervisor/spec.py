@@ -11,7 +11,8 @@ from common.spec import ALL_TOPICS, ServiceSpec
 # run's map.bt was saved (and how many scans it holds) in the recording.  ``flexhil record``
 # runs as its child and subscribes to everything; ``flexhil replay`` republishes whatever a
 # recording holds, which a spec cannot list yet (publishes has no wildcard), and makes up
-# `clock` ticks for recordings of wall-clock runs.
+# `clock` ticks for recordings of wall-clock runs.  ``flexhil view`` (alone, or its child with
+# --view) subscribes to everything and asks for the ``map`` snapshot under the same identity.
 SPEC = ServiceSpec(
     name="supervisor",
     help="Start a profile's services, supervise them, drive and record the mission.",
@@ -20,6 +21,6 @@ SPEC = ServiceSpec(
     queries=("map",),
     watches_liveliness=True,
     sim_clock=False,
-    also_runs=("recorder",),
+    also_runs=("recorder", "view"),
     hosts=("ground",),
 )
