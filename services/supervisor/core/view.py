@@ -314,7 +314,8 @@ class MapTiles:
         return ((_unpack(keys) + 0.5) * self.resolution_m).astype(np.float32).reshape(-1, 3)
 
     def boxes(self, tile: tuple[int, int]) -> Boxes:
-        """The occupied cells of ``tile`` as boxes (empty when the tile has none)."""
+        """The occupied cells of ``tile`` (indices ``floor(x / tile_m), floor(y / tile_m)``)
+        as boxes at the voxel centres, m, ENU (empty when the tile has none)."""
         keys = np.fromiter(self._tiles.get(tile, ()), dtype=np.int64)
         keys.sort()  # a stable order: the same content gives the same bytes
         return self.as_boxes(tile_path(tile), self.centers_of(keys))
@@ -430,7 +431,20 @@ class ViewModel:
     # ------------------------------------------------------------------ ingest
 
     def ingest(self, topic: str, msg: Message) -> list[Entity]:
-        """Entities to draw for ``msg`` received on ``topic`` (often none: rate limits)."""
+        """Entities to draw for ``msg`` received on ``topic``.
+
+        Parameters
+        ----------
+        topic
+            Topic under ``flexhil/<vehicle>/`` (``map`` for a snapshot the shell fetched).
+        msg
+            The decoded message; its ``stamp`` (session clock, s) is when to log what this
+            returns.
+
+        Returns
+        -------
+        The entities to (re)draw, often none (rate limits, unchanged map): world ENU, metres.
+        """
         c = self.counters
         c.messages += 1
         c.by_topic[topic] = c.by_topic.get(topic, 0) + 1
