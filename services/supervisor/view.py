@@ -148,10 +148,20 @@ class RerunSink:
             sinks.append(relay)
         if not sinks:
             raise SupervisorError("flexhil view: nothing to do (neither serving nor saving)")
-        self.rec.set_sinks(*sinks, default_blueprint=_blueprint(added_window_s))
+        try:
+            self.rec.set_sinks(*sinks, default_blueprint=_blueprint(added_window_s))
+        except RuntimeError as exc:  # rerun's bind error: the relay's port is taken
+            raise SupervisorError(f"cannot serve the view's data on {bind_ip}:"
+                                  f"{self.grpc_port} ({exc}); --grpc-port 0 picks a free "
+                                  "port") from exc
         if serve:
-            rr.serve_web_viewer(bind_ip=bind_ip, web_port=self.web_port, open_browser=False,
-                                connect_to=self.grpc_uri)
+            try:
+                rr.serve_web_viewer(bind_ip=bind_ip, web_port=self.web_port,
+                                    open_browser=False, connect_to=self.grpc_uri)
+            except RuntimeError as exc:
+                raise SupervisorError(f"cannot serve the view's page on {bind_ip}:"
+                                      f"{self.web_port} ({exc}); --port 0 picks a free "
+                                      "port") from exc
         #: Payload bytes logged per entity kind (array bytes and text, before rerun's framing).
         self.bytes_by_kind: Counter[str] = Counter()
         self.logged: Counter[str] = Counter()

@@ -367,3 +367,19 @@ def test_the_supervisor_starts_the_view_before_the_services_and_stops_it(tmp_pat
     finally:
         sup.shutdown()
     assert sup.viewer is not None and not sup.viewer.running()
+
+
+def test_a_taken_port_is_a_clear_error(tmp_path: Path) -> None:
+    import socket
+
+    from common.errors import SupervisorError
+    from services.supervisor.view import RerunSink
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        taken = s.getsockname()[1]
+        with pytest.raises(SupervisorError, match="--port 0 picks a free port"):
+            RerunSink(web_port=taken, grpc_port=0)
+        with pytest.raises(SupervisorError, match="--grpc-port 0 picks a free port"):
+            RerunSink(web_port=0, grpc_port=taken)
