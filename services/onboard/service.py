@@ -29,9 +29,10 @@ from typing import Any
 
 import numpy as np
 
-from common.errors import MavlinkError
+from common.clock import OffsetEstimator
+from common.errors import FlexhilError, MavlinkError
 from common.geometry import yaw_of
-from common.messages import Event, ExploreStatus, MissionCmd, OnboardState, Path, Pose
+from common.messages import Event, ExploreStatus, Imu, MissionCmd, OnboardState, Path, Pose
 from common.messages import Setpoint as SetpointMsg
 from services.onboard.core.machine import (
     AIRBORNE,
@@ -170,6 +171,34 @@ class Onboard:
         #: Poses dropped for a stamp going ``backwards`` or repeated (``duplicate``), stamped in
         #: the ``future``; ``late``: kept but older than the hold timeout when they arrived.
         self.pose_stats = {"backwards": 0, "duplicate": 0, "future": 0, "late": 0}
+        self._imu_clock = OffsetEstimator()
+        self._imu_last_stamp: float | None = None
+        #: Autopilot IMU samples dropped because their stamp did not increase.
+        self.imu_stats = {"reordered": 0}
+
+    # -------------------------------------------------------------- the autopilot's IMU
+
+    def on_imu(self, sample: Any) -> None:
+        """Publish one autopilot IMU sample (:class:`~services.onboard.mavlink_link.ImuSample`)
+        on ``imu``, its autopilot-clock time mapped onto the session clock (latency floor)."""
+        stamp = self._imu_clock.resolve(sample.time_s, float(self.clock.now()))
+        if self._imu_last_stamp is not None and stamp <= self._imu_last_stamp:
+            # The floor dropped (samples queued before we read the port came first, or the
+            # autopilot rebooted): consumers need increasing stamps, so these few go.
+            self.imu_stats["reordered"] += 1
+            n = self.imu_stats["reordered"]
+            if n <= 3 or n % 500 == 0:
+                log.info("autopilot IMU sample at %.4f s not after %.4f s: dropped (%d so "
+                         "far)", stamp, self._imu_last_stamp, n)
+            return
+        self._imu_last_stamp = stamp
+        try:
+            self.bus.publish("imu", Imu(
+                stamp=stamp, angular_velocity_radps=sample.angular_velocity_radps,
+                linear_acceleration_mps2=sample.linear_acceleration_mps2,
+                orientation=sample.orientation))
+        except (FlexhilError, ValueError) as exc:  # a sample pydantic refuses: never the link
+            log.warning("autopilot IMU sample not published: %s", exc)
 
     # -------------------------------------------------------------- subscriptions
 
@@ -178,7 +207,8 @@ class Onboard:
         self.bus.subscribe("path/local", self.on_path, Path)
         self.bus.subscribe("mission/cmd", self.on_cmd, MissionCmd)
         self.bus.subscribe("explore/status", self.on_explore, ExploreStatus)
-        self.bus.subscribe("event/collision", self.on_collision, Event)
+        if self.params.collision_events:
+            self.bus.subscribe("event/collision", self.on_collision, Event)
 
     def pose_time(self, stamp_s: float, arrived_s: float) -> float | None:
         """When a pose stamped ``stamp_s`` (session clock) was taken, on the monotonic clock.
@@ -427,6 +457,7 @@ class Onboard:
         data = self.stats.summary(1.0 / self.params.loop_rate_hz)
         data["final_state"] = self.state.phase.value
         data.update({f"poses_{k}": v for k, v in self.pose_stats.items()})
+        data.update({f"imu_{k}": v for k, v in self.imu_stats.items()})
         link_stats = getattr(self.link, "stats", None)
         if link_stats is not None:
             data.update({f"link_{k}": v for k, v in vars(link_stats).items()})
@@ -453,7 +484,8 @@ def make_link(params: Params, signing_key: bytes | None = None) -> Any:
                        heartbeat_rate_hz=params.heartbeat_rate_hz,
                        heartbeat_timeout_s=params.heartbeat_timeout_s,
                        ack_timeout_s=params.ack_timeout_s, retries=params.command_retries,
-                       mute_telemetry=params.mute_telemetry)
+                       mute_telemetry=params.mute_telemetry,
+                       imu_rate_hz=params.imu_rate_hz if params.publish_imu else 0.0)
 
 
 def run(ctx: Any) -> None:
@@ -470,10 +502,13 @@ def run(ctx: Any) -> None:
         from services.protocols.mavlink_signing import profile_key
 
         key = profile_key(ctx.profile)
-    link = make_link(params, key).open()
+    link = make_link(params, key)
     try:
         onboard = Onboard(params, ctx.bus, link, ctx.clock, pose_topic=ctx.profile.pose_topic,
                           stats_path=stats_path)
+        if params.publish_imu and hasattr(link, "on_imu"):
+            link.on_imu = onboard.on_imu
+        link.open()
         onboard.subscribe()
         # Everything allocated so far (modules, pydantic schemas, Zenoh, pymavlink tables) lives
         # for the whole run: move it out of the collector's sight so a full collection does

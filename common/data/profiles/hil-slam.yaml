@@ -41,11 +41,22 @@ services:
   mocap: {host: ground}
   world:
     host: ground
-    params: {scene: lab-pillars}
+    # On top of the body: the default mount (15 cm below the body origin) is under the floor
+    # while the drone stands on it, where SLAM sees nothing but the floor's underside.
+    params:
+      scene: lab-pillars
+      lidar: {mount_position_m: [0.0, 0.0, 0.1]}
   slam:
     host: ground
-    # The mocap pose seeds the first estimate, then only measures its error.
-    params: {seed_from: mocap}
+    # The mocap pose seeds the first estimate, then only measures its error.  The LIDAR mount
+    # is the world's; nothing lies beyond the room's 10 m diagonal to register to.
+    params:
+      seed_from: mocap
+      core: {lidar_position_body_m: [0.0, 0.0, 0.1], max_range_m: 12.0}
+      # A scan's estimate is a sweep and a registration old when it arrives (0.15-0.3 s, more
+      # on a busy ground station): between scans the estimate is carried forward on the
+      # autopilot's IMU and published at 50 Hz, fresh enough for the 0.4 s stale-pose hold.
+      predict_rate_hz: 50.0
   mapper:
     host: ground
     # The lab's volume (8 x 6 x 3 m room): what the twin's LIDAR can see of the virtual scene.
@@ -61,8 +72,11 @@ services:
   onboard:
     host: onboard
     # The autopilot fuses the mocap pose (PX4 EKF2 vision fusion), like on the real vehicle.
+    # SLAM takes the flight controller's IMU (HIGHRES_IMU over MAVLink), as on the real
+    # vehicle: the twin simulates no IMU.
     params:
       forward_pose: true
+      publish_imu: true
       takeoff_altitude_m: 1.2
       geofence_min_m: [-3.8, -2.8, -0.5]
       geofence_max_m: [3.8, 2.8, 2.6]
