@@ -1,5 +1,5 @@
-"""CLI of the supervisor: ``flexhil up``, ``demo``, ``mission``, ``record``, ``replay`` and
-``evaluate``."""
+"""CLI of the supervisor: ``flexhil up``, ``demo``, ``mission``, ``record``, ``replay``,
+``evaluate`` and ``view``."""
 
 from __future__ import annotations
 
@@ -38,6 +38,10 @@ SpeedOpt = Annotated[float | None, typer.Option(
     "--speed", help="sim profiles: run the world K times faster than real time")]
 NoRecordOpt = Annotated[bool, typer.Option(
     "--no-record", help="do not record the bus into <run dir>/flight.mcap")]
+ViewOpt = Annotated[bool, typer.Option(
+    "--view", help="also serve the live 3D view (flexhil view) and print its address")]
+ViewPortOpt = Annotated[int, typer.Option(
+    "--view-port", help="with --view: HTTP port of the page (0: a free one)")]
 SigningOpt = Annotated[bool | None, typer.Option(
     "--mavlink-signing/--no-mavlink-signing", help="MAVLink 2 signing between the onboard and "
     "the autopilot (default: the profile's mavlink_signing.enabled, on in hil, hil-slam and "
@@ -75,6 +79,17 @@ def _security_sets(mode: str | None) -> list[str]:
     return [f"security.mode={mode}"]
 
 
+_shown_views: set[str] = set()
+
+
+def _show_view(sup: Supervisor) -> None:
+    """Print the live view's address once, when it serves (flexhil up/demo --view)."""
+    url = sup.view_url
+    if url and url not in _shown_views:
+        _shown_views.add(url)
+        console.print(f"live view: [bold]{url}[/]")
+
+
 class StatusTableUI:
     """Live status table of ``flexhil up``: service, alive, rates, restarts, last error."""
 
@@ -84,6 +99,7 @@ class StatusTableUI:
             self.live.start()
 
     def update(self, sup: Supervisor, rec: Recorder) -> None:
+        _show_view(sup)
         if not self.live:
             return
         t = Table(title=f"flexhil up — profile {sup.profile.name}, mission: "
@@ -142,6 +158,7 @@ class LogUI:
         self._alive: tuple[str, ...] = ()
 
     def update(self, sup: Supervisor, rec: Recorder) -> None:
+        _show_view(sup)
         now = time.monotonic()
         alive = tuple(c.name for c in sup.children.values() if c.alive)
         state = sup.mission.last_state
@@ -171,6 +188,7 @@ class ProgressUI:
         self.progress.start()
 
     def update(self, sup: Supervisor, rec: Recorder) -> None:
+        _show_view(sup)
         info = progress_info(sup.profile.clock, rec.rec.sim_time_s, rec.rec.first_stamp_s,
                              time.monotonic() - self.t0, sup.mission.coverage,
                              sup.mission.last_state)
@@ -197,8 +215,9 @@ def _router_for(router: str | None, prof_connect: list[str]) -> str:
 
 def _run(profile: str, sets: list[str], router: str | None, run_dir: Path | None,
          speed: float | None, until: str, max_wall_s: float, ui_kind: str, log_level: str,
-         record: bool = True) -> MissionResult:
-    sup, out = _supervisor(profile, sets, router, run_dir, speed, log_level, record)
+         record: bool = True, view_port: int | None = None) -> MissionResult:
+    sup, out = _supervisor(profile, sets, router, run_dir, speed, log_level, record,
+                           view_port=view_port)
     interactive = console.is_terminal
     ui = StatusTableUI(interactive) if ui_kind == "table" else ProgressUI(True)
     return run_mission(sup, out, ui=ui, max_wall_s=max_wall_s, until=until)
@@ -206,7 +225,8 @@ def _run(profile: str, sets: list[str], router: str | None, run_dir: Path | None
 
 def _supervisor(profile: str, sets: list[str], router: str | None, run_dir: Path | None,
                 speed: float | None, log_level: str, record: bool = True, spawn: bool = True,
-                start_timeout_s: float = 60.0) -> tuple[Supervisor, Path]:
+                start_timeout_s: float = 60.0,
+                view_port: int | None = None) -> tuple[Supervisor, Path]:
     from common.config import load_profile
 
     setup_logging(log_level)
@@ -225,7 +245,10 @@ def _supervisor(profile: str, sets: list[str], router: str | None, run_dir: Path
         router or (prof.zenoh.connect[0] if prof.zenoh.connect else "tcp/127.0.0.1:7447"))
     sup = Supervisor(profile, router_listen=endpoint, run_dir=out, sets=sets, extra_args=extra,
                      record=out / "flight.mcap" if record else None, spawn=spawn,
-                     start_timeout_s=start_timeout_s)
+                     start_timeout_s=start_timeout_s,
+                     # The relay's port is free-picked: only the page's is the user's to choose.
+                     view=None if view_port is None else ["--port", str(view_port),
+                                                          "--grpc-port", "0"])
     install_stop_signals(sup.stop)
     return sup, out
 
@@ -284,6 +307,8 @@ def up(
         = "forever",
     max_wall_s: Annotated[float, typer.Option("--max-wall-s", help="wall-time limit")] = 86400.0,
     no_record: NoRecordOpt = False,
+    view: ViewOpt = False,
+    view_port: ViewPortOpt = 9090,
     mavlink_signing: SigningOpt = None,
     security_mode: SecurityOpt = None,
     log_level: LogLevelOpt = "WARNING",
@@ -295,7 +320,8 @@ def up(
     try:
         res = _run(profile, [*_signing_sets(sets or [], mavlink_signing),
                              *_security_sets(security_mode)], router, run_dir, speed,
-                   until, max_wall_s, "table", log_level, record=not no_record)
+                   until, max_wall_s, "table", log_level, record=not no_record,
+                   view_port=view_port if view else None)
     except ConfigError as exc:
         fail(str(exc), 2)
         return
@@ -368,6 +394,8 @@ def demo(
     speed: SpeedOpt = None,
     max_wall_s: Annotated[float, typer.Option("--max-wall-s", help="wall-time limit")] = 600.0,
     no_record: NoRecordOpt = False,
+    view: ViewOpt = False,
+    view_port: ViewPortOpt = 9090,
     mavlink_signing: SigningOpt = None,
     security_mode: SecurityOpt = None,
     log_level: LogLevelOpt = "WARNING",
@@ -378,7 +406,8 @@ def demo(
         if speed is None:
             speed = _demo_speed(profile, sets)
         res = _run(profile, sets, router, run_dir, speed, "landed", max_wall_s,
-                   "progress", log_level, record=not no_record)
+                   "progress", log_level, record=not no_record,
+                   view_port=view_port if view else None)
     except ConfigError as exc:
         fail(str(exc), 2)
         return
@@ -591,3 +620,114 @@ def evaluate(
         return
     console.print_json(json.dumps(m))
     console.print(f"plot: {Path(run_dir) / 'evaluation.png'}")
+
+
+# ---------------------------------------------------------------------------- view
+
+
+def view(
+    recording: Annotated[Path | None, typer.Option(
+        "--recording", help="draw this flight.mcap instead of the live bus")] = None,
+    port: Annotated[int, typer.Option(
+        "--port", help="HTTP port of the web viewer (0: a free one)")] = 9090,
+    grpc_port: Annotated[int, typer.Option(
+        "--grpc-port", help="port of the Rerun Relay the page streams from (0: a free one)")]
+        = 9876,
+    bind: Annotated[str, typer.Option(
+        "--bind", help="address to listen on (0.0.0.0: also other machines)")] = "127.0.0.1",
+    save: Annotated[Path | None, typer.Option(
+        "--save", help="also write what is drawn to this .rrd file (rerun opens it)")] = None,
+    no_serve: Annotated[bool, typer.Option(
+        "--no-serve", help="do not serve a page (with --save: convert a recording)")] = False,
+    speed: Annotated[float, typer.Option(
+        "--speed", help="with --recording: K times the recorded rate (0: at once)")] = 0.0,
+    memory_limit: Annotated[str, typer.Option(
+        "--memory-limit", help="what the relay keeps for late viewers (e.g. 1GiB, 25%)")]
+        = "1GiB",
+    tile_m: Annotated[float, typer.Option(
+        "--tile-m", help="map tile edge, m: a map delta resends the tiles it touches")] = 2.0,
+    z_range: Annotated[tuple[float, float], typer.Option(
+        "--z-range", help="heights (m) at the ends of the map's colour ramp")] = (0.0, 6.0),
+    open_browser: Annotated[bool, typer.Option(
+        "--open", help="open the page in this machine's browser")] = False,
+    profile: ProfileOpt = "sim",
+    sets: SetOpt = None,
+    vehicle: VehicleOpt = None,
+    mode: ModeOpt = None,
+    connect: ConnectOpt = None,
+    duration_s: Annotated[float | None, typer.Option(
+        "--duration", help="stop after this many seconds (default: until Ctrl-C/SIGTERM)")]
+        = None,
+    log_level: LogLevelOpt = "WARNING",
+) -> None:
+    """Live 3D view in the browser (rerun's web viewer, offline): map, vehicle, scan, paths."""
+    import threading
+    import webbrowser
+
+    setup_logging(log_level)
+    try:
+        from services.supervisor.core.view import ViewModel, ViewParams
+        from services.supervisor.view import (
+            BusFeed,
+            RerunSink,
+            feed_recording,
+            open_recording,
+            pose_topic_of,
+        )
+    except ImportError as exc:
+        fail(f"view needs the ground extra ({exc}): pip install 'flexhil[ground]'", 3)
+        return
+    if no_serve and save is None:
+        fail("--no-serve needs --save FILE.rrd", 2)
+    stop = threading.Event()
+    install_stop_signals(stop)
+    try:
+        from common.config import load_profile
+
+        prof = load_profile(profile, sets=sets or [])
+        reader = open_recording(recording) if recording is not None else None
+        pose_topic = (pose_topic_of(reader.info.profile, f"pose/{prof.pose_source}")
+                      if reader is not None else f"pose/{prof.pose_source}")
+        model = ViewModel(ViewParams(pose_topic=pose_topic, tile_m=tile_m,
+                                     z_range_m=(float(z_range[0]), float(z_range[1]))))
+        sink = RerunSink(serve=not no_serve, bind_ip=bind, web_port=port, grpc_port=grpc_port,
+                         memory_limit=memory_limit, save=save,
+                         added_window_s=model.p.added_window_s)
+        if sink.url:
+            # One line a script (or flexhil up --view) can find: the page to open.
+            console.print(f"view: {sink.url}")
+            if open_browser:
+                webbrowser.open(sink.url)
+        deadline = time.monotonic() + duration_s if duration_s else float("inf")
+        if reader is not None:
+            stats = feed_recording(reader, model, sink, speed=speed, stop=stop)
+            console.print(f"drew {sum(stats['received'].values())} messages of {recording}: "
+                          f"{stats['map_occupied_cells']} occupied cells in "
+                          f"{stats['map_tiles']} tiles")
+            while not no_serve and not stop.wait(0.2) and time.monotonic() < deadline:
+                pass
+        else:
+            from common.bus import Bus
+            from common.runtime import secured_zenoh, zenoh_with_overrides
+
+            # Under mtls the view speaks as the supervisor: it subscribes and asks for `map`.
+            zcfg = secured_zenoh(prof, zenoh_with_overrides(prof.zenoh, mode, connect),
+                                 "supervisor", vehicle)
+            with Bus(zcfg, vehicle=vehicle or prof.vehicle) as bus:
+                feed = BusFeed(bus, model, sink).start()
+                try:
+                    while not stop.wait(0.2) and time.monotonic() < deadline:
+                        pass
+                finally:
+                    stats = feed.stop()
+            console.print(f"drew {sum(stats['received'].values())} messages; map "
+                          f"{stats['map_bytes_per_update']} B per update, CPU "
+                          f"{stats['cpu_percent_of_core']:.1f} % of a core")
+        sink.close()
+    except ConfigError as exc:
+        fail(str(exc), 2)
+        return
+    except FlexhilError as exc:
+        fail(str(exc), 1)
+        return
+    console.print_json(json.dumps(stats))
