@@ -54,7 +54,10 @@ _ENV_RESERVED = {"FLEXHIL_PROFILE_DIR", "FLEXHIL_LOG_LEVEL", "FLEXHIL_RUNS_DIR",
                  "FLEXHIL_VENV", "FLEXHIL_VEHICLE_NAME",
                  # common.runtime (stop with the mission driver) and docker-compose.yml's own
                  # settings (world speed, the mission container's user).
-                 "FLEXHIL_EXIT_WITH", "FLEXHIL_SPEED", "FLEXHIL_UID", "FLEXHIL_GID"}
+                 "FLEXHIL_EXIT_WITH", "FLEXHIL_SPEED", "FLEXHIL_UID", "FLEXHIL_GID",
+                 # The supervisor's lock directory and its children's lifeline
+                 # (services/supervisor/lock.py, common/lifeline.py).
+                 "FLEXHIL_RUNTIME_DIR", "FLEXHIL_PARENT_PID", "FLEXHIL_ORPHAN_GRACE_S"}
 
 __all__ = ["Host"]
 

@@ -73,6 +73,17 @@ class ServiceSpec:
         reception order (each with ``topic``, ``log_time_s`` and ``message()``), ``params`` is
         the service's parameter model as the recorded run resolved it, and the dict says what
         was written.  Loaded like :attr:`cli`, so the replay tool never imports the service.
+    heartbeat
+        Topics among ``publishes`` it puts at a steady rate whatever its inputs do (the
+        world's clock, the onboard's state).  When every one of them it has published since
+        its start stays silent for ``watchdog_s`` while the process runs, the supervisor
+        takes it for hung and restarts it.  Empty: only the liveliness token is watched (a
+        service whose output follows its input would look hung whenever its input stops).
+    watchdog_s
+        How long the service may go without its liveliness token (once it had one) or its
+        heartbeat topics before the supervisor restarts it, s.  The router drops the token of
+        a frozen process only when its session lease (10 s) expires, so a hang seen through
+        the token alone takes about ``10 + watchdog_s``.
     """
 
     name: str
@@ -91,6 +102,8 @@ class ServiceSpec:
     note: str = ""
     replay: str | None = None
     also_runs: tuple[str, ...] = ()
+    heartbeat: tuple[str, ...] = ()
+    watchdog_s: float = 5.0
 
     def __post_init__(self) -> None:
         for role in ("publishes", "subscribes", "queries", "answers"):
@@ -99,6 +112,11 @@ class ServiceSpec:
                     continue
                 if topics.find(name) is None:
                     raise ConfigError(f"spec {self.name}: {role} names unknown topic {name!r}")
+        if not set(self.heartbeat) <= set(self.publishes):
+            raise ConfigError(f"spec {self.name}: heartbeat {list(self.heartbeat)} must be "
+                              f"among what it publishes")
+        if self.watchdog_s <= 0:
+            raise ConfigError(f"spec {self.name}: watchdog_s must be positive")
 
     def load_cli(self) -> Any:
         """Import and return the typer app named by :attr:`cli`.

@@ -396,6 +396,10 @@ _mount_optional("services.supervisor.cli", "replay",
 
 def main() -> None:
     """Console-script entry point."""
+    from common.lifeline import bind_to_parent
+
+    # First: a service started by `flexhil up` must not outlive it (common/lifeline.py).
+    bind_to_parent()
     app()
 
 

@@ -70,12 +70,15 @@ def pytest_sessionstart(session: pytest.Session) -> None:
     Services started as subprocesses then load the cached machine code instead of compiling
     inside their start-up deadlines.  Security material a test creates (the MAVLink signing
     key of ``flexhil up --profile hil``) goes to a per-session ``XDG_CONFIG_HOME``, never into
-    the user's own ``~/.config``.
+    the user's own ``~/.config``.  Supervisor lock files (one ``flexhil up`` per vehicle) go to
+    a per-session ``FLEXHIL_RUNTIME_DIR``: test sessions running side by side on one machine,
+    each flying vehicle ``uav1``, must not refuse each other.
     """
     import importlib
     import tempfile
 
     os.environ["XDG_CONFIG_HOME"] = tempfile.mkdtemp(prefix="flexhil-test-config-")
+    os.environ["FLEXHIL_RUNTIME_DIR"] = tempfile.mkdtemp(prefix="flexhil-test-run-")
     # The hil, hil-slam and autonomous profiles default to mTLS (issue 15); tests of mocap,
     # twin, lidar and the like use those profiles with plain loopback sessions of their own.
     # Tests of security itself (tests/common/test_security.py, the hil system test) drop this

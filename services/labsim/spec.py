@@ -15,4 +15,5 @@ SPEC = ServiceSpec(
     publishes=("pose/truth",),
     subscribes=(),
     hosts=("lab", "ground"),
+    heartbeat=("pose/truth",),
 )

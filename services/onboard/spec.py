@@ -16,4 +16,5 @@ SPEC = ServiceSpec(
     publishes=("onboard/state",),
     subscribes=(*POSES, "path/local", "mission/cmd", "explore/status", "event/collision"),
     hosts=("onboard", "ground"),
+    heartbeat=("onboard/state",),
 )

@@ -73,7 +73,8 @@ def _security_sets(mode: str | None) -> list[str]:
 
 
 class StatusTableUI:
-    """Live status table of ``flexhil up``: service, alive, rates, restarts, last error."""
+    """Live status table of ``flexhil up``: each child (the router first), its state, rates,
+    restarts, what the watchdog did, its last error."""
 
     def __init__(self, enabled: bool) -> None:
         self.live = Live(console=console, refresh_per_second=2) if enabled else None
@@ -86,13 +87,14 @@ class StatusTableUI:
         t = Table(title=f"flexhil up — profile {sup.profile.name}, mission: "
                         f"{sup.mission.last_state or '-'}, coverage "
                         f"{sup.mission.coverage * 100:.1f} %")
-        for col in ("service", "alive", "rates (Hz)", "restarts", "last error"):
+        for col in ("service", "state", "rates (Hz)", "restarts", "watchdog", "last error"):
             t.add_column(col)
         for row in sup.status():
-            alive = "[green]yes[/]" if row.alive else ("[yellow]starting[/]" if row.running
-                                                        else "[red]no[/]")
+            colour = ("green" if row.state == "alive" else
+                      "red" if row.state.startswith(("failed", "down")) else "yellow")
             rates = ", ".join(f"{k} {v:.0f}" for k, v in row.rates.items()) or "-"
-            t.add_row(row.service, alive, rates, str(row.restarts), row.last_error or "")
+            t.add_row(row.service, f"[{colour}]{row.state}[/]", rates, str(row.restarts),
+                      row.watchdog or "-", row.last_error or "")
         self.live.update(t)
 
     def close(self) -> None:
@@ -304,7 +306,7 @@ def up(
     console.print_json(json.dumps({k: res.summary[k] for k in (
         "coverage", "flight_time_s", "path_length_m", "collisions", "wall_time_s")
         if k in res.summary}))
-    if res.outcome == "collision":
+    if res.outcome == "collision" or res.outcome.startswith("failed"):
         raise typer.Exit(1)
 
 

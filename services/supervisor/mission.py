@@ -61,7 +61,9 @@ def run_mission(
     failsafe landing), and also, after commanding a land, on a collision (outcome
     ``"collision"``) or a failsafe hold lasting over ``hold_limit_s`` of wall time (holds that
     only an operator's ``start`` clears); ``forever`` runs until Ctrl-C/SIGTERM or
-    ``max_wall_s``.
+    ``max_wall_s``.  Under either, a child the supervisor gave up (it used its restart
+    budget, :attr:`Supervisor.failure`) lands the vehicle and ends the run with outcome
+    ``"failed: <service> failed: restarted N times in W s"``.
     """
     ui = ui or NullUI()
     rec = Recorder(sup.profile.pose_topic, run_dir, truth_topic_of(sup.profile.enabled_services()))
@@ -73,18 +75,29 @@ def run_mission(
     try:
         sup.start()
         if not sup.wait_all_alive():
+            if sup.failure:
+                raise SupervisorError(f"{sup.failure} before the mission started")
             missing = [f"{c.name} ({c.last_error or 'no liveliness token'})"
                        for c in sup.children.values() if not c.alive]
             raise SupervisorError(f"services not alive after {sup.start_timeout_s:.0f} s: "
                                   + ", ".join(missing))
         if sup.drive_mission and not sup.start_mission(timeout_s=min(120.0, max_wall_s)) \
-                and not sup.mission.collision:
+                and not sup.mission.collision and not sup.failure:
             raise SupervisorError(f"take-off did not reach HOVER (onboard state: "
                                   f"{sup.mission.last_state or 'none'})")
         while not sup.stop.is_set():
             sup.poll()
             ui.update(sup, rec)
             m = sup.mission
+            if sup.failure:
+                # A child given up: the system no longer works as a whole, whatever `until`
+                # says.  Land if the onboard can still hear us; shutdown's SIGTERM to the
+                # onboard (its own finally path lands) covers the case it cannot.
+                outcome = f"failed: {sup.failure}"
+                log.error("%s: landing and ending the mission", sup.failure)
+                if m.flew and not m.over:
+                    _land(sup)
+                break
             if until == "landed" and sup.mission_started and m.over:
                 outcome = "complete" if m.complete else (
                     f"landed early ({m.failsafe or 'not done'})")
@@ -120,7 +133,10 @@ def run_mission(
         coverage, cov_detail = ground_truth_coverage(sup.profile, snap)
         summary = rec.write(
             extra={"outcome": outcome, "profile": sup.profile.name,
-                   "restarts": {c.name: sup.restarts_of(c) for c in sup.children.values()},
+                   "restarts": {c.name: sup.restarts_of(c) for c in sup.supervised()},
+                   "watchdog": {c.name: c.watchdog_kills for c in sup.supervised()
+                                if c.watchdog_kills},
+                   "failed": {c.name: c.failed for c in sup.supervised() if c.failed},
                    **cov_detail},
             coverage=coverage,
         )

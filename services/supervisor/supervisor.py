@@ -1,11 +1,17 @@
 """``flexhil up``: start a profile's services as processes around a Zenoh router and keep them.
 
-The supervisor runs the router in-process (the Python session in router mode), starts every
+The supervisor holds the vehicle's lock (one supervisor per vehicle, :mod:`.lock`), starts the
+router as a child process (``flexhil router``; under mTLS with the access rules), then every
 enabled service of the profile (in the registry's start order) as ``python -m services.cli <svc>
---profile P --mode client --connect <router>`` in the caller's working directory, watches their
-liveliness tokens and traffic, restarts a service that dies (exponential backoff), optionally
-drives the mission (takeoff, then start, once everything is alive), and shuts everything down on
-Ctrl-C, SIGTERM, or when the mission is over.
+--profile P --mode client --connect <router>`` in the caller's working directory.  It watches
+their liveliness tokens and traffic, restarts a child that dies (the router too; exponential
+backoff), and restarts one that hangs: its liveliness token gone, or its heartbeat topics (the
+spec's ``heartbeat``) silent, for the spec's ``watchdog_s`` while the process still runs.
+Restarts are bounded (``max_restarts`` within ``restart_window_s``); a child that exceeds them
+is given up (``failed: restarted 5 times in 60 s``) and :attr:`Supervisor.failure` tells the
+mission loop to land and end the run.  It optionally drives the mission (takeoff, then start,
+once everything is alive), and shuts everything down on Ctrl-C, SIGTERM, or when the mission is
+over.  Children do not outlive it, however it ends (:mod:`common.lifeline`).
 
 With ``spawn=False`` (``flexhil mission``) the services run elsewhere (one container each under
 ``docker compose``, systemd units, another machine): the supervisor only connects to their router,
@@ -28,14 +34,15 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 
-from common import security
-from common.bus import Bus, Router
+from common import lifeline, security
+from common.bus import Bus
 from common.codec import decode
 from common.config import Profile, ZenohConfig, load_profile
 from common.errors import BusError, ConfigError, DecodeError, SupervisorError
 from common.messages import Event, ExploreStatus, MissionCmd, OnboardState
 from services.registry import REGISTRY
-from services.supervisor.core.policy import Backoff, MissionTracker, RateMeter
+from services.supervisor.core.policy import Backoff, MissionTracker, RateMeter, RestartBudget
+from services.supervisor.lock import VehicleLock
 
 log = logging.getLogger(__name__)
 
@@ -95,11 +102,45 @@ class Child:
     exit_codes: list[int] = field(default_factory=list)
     #: Times the liveliness token came back after it had gone (a restart by someone else).
     token_returns: int = 0
+    #: Restarts allowed within a window; past it the child is given up (:attr:`failed`).
+    budget: RestartBudget = field(default_factory=RestartBudget)
+    #: Final state of a child given up ("failed: restarted 5 times in 60 s"); '' while kept.
+    failed: str = ""
+    #: Topics whose silence means hung (the spec's ``heartbeat``), and how long is too long.
+    heartbeat: tuple[str, ...] = ()
+    watchdog_s: float = 5.0
+    #: Whether the child declares a liveliness token (the router does not).
+    has_token: bool = True
+    #: Hangs the watchdog ended, and what it saw the last time.
+    watchdog_kills: int = 0
+    watchdog_last: str = ""
+    #: Watch state of the current process: start, token seen/lost, last heartbeat sample.
+    started_at: float = 0.0
+    token_seen: bool = False
+    token_lost_at: float | None = None
+    last_beat: float | None = None
     _seen_gone: bool = False
     _log_pos: int = 0
 
     def running(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
+
+    def hung(self, now: float, grace_from: float = 0.0) -> str:
+        """Why the running process looks hung at ``now``, or '' if it does not.
+
+        ``grace_from``: no silence counts from before this time (the router's last start:
+        every token and sample pauses while clients reconnect).
+        """
+        if not self.running():
+            return ""
+        if self.has_token and self.token_seen and not self.alive and \
+                self.token_lost_at is not None and \
+                now - max(self.token_lost_at, grace_from) > self.watchdog_s:
+            return f"liveliness token gone for {now - self.token_lost_at:.0f} s"
+        if self.last_beat is not None and \
+                now - max(self.last_beat, grace_from) > self.watchdog_s:
+            return f"no {', '.join(self.heartbeat)} for {now - self.last_beat:.0f} s"
+        return ""
 
     def scan_log(self) -> None:
         """Remember the last error-looking line the service wrote."""
@@ -117,7 +158,11 @@ class Child:
 
 @dataclass
 class Status:
-    """A row of the live status table."""
+    """A row of the live status table.
+
+    ``state`` is ``alive``, ``starting``, ``restarting in 2.0 s``, ``down`` or the final
+    ``failed: ...``; ``watchdog`` says how often the watchdog ended a hang, and why last.
+    """
 
     service: str
     running: bool
@@ -125,6 +170,8 @@ class Status:
     restarts: int
     rates: dict[str, float]
     last_error: str
+    state: str = ""
+    watchdog: str = ""
 
 
 class Supervisor:
@@ -153,10 +200,24 @@ class Supervisor:
         before the services and stopped after them, so it sees every message); None: no
         recording.
     spawn
-        True: run the router in-process and start the services as child processes.  False:
-        the services and the router run elsewhere; ``router_listen`` is then the endpoint to
-        connect to, and the supervisor watches, drives and records only (a service's restarts
-        are counted from its liveliness token coming back).
+        True: take the vehicle's lock, start the router and the services as child processes.
+        False: the services and the router run elsewhere; ``router_listen`` is then the
+        endpoint to connect to, and the supervisor watches, drives and records only (a
+        service's restarts are counted from its liveliness token coming back).
+    max_restarts, restart_window_s
+        A child restarted ``max_restarts`` times within ``restart_window_s`` is given up
+        when it dies again.
+    backoff_initial_s
+        First restart delay; it doubles for a child that keeps dying (up to 20 s).
+    watchdog_s
+        Per-service watchdog timeouts replacing the specs' ``watchdog_s``.
+    lock_dir
+        Directory of the vehicle lock (default :func:`.lock.lock_dir`).
+
+    Notes
+    -----
+    Call :meth:`start` and :meth:`poll` from one long-lived thread: the kernel sends a child
+    its parent-death signal when the *thread* that started it ends.
     """
 
     def __init__(
@@ -172,6 +233,11 @@ class Supervisor:
         env: dict[str, str] | None = None,
         record: Path | None = None,
         spawn: bool = True,
+        max_restarts: int = 5,
+        restart_window_s: float = 60.0,
+        backoff_initial_s: float = 0.5,
+        watchdog_s: Mapping[str, float] | None = None,
+        lock_dir: Path | None = None,
     ) -> None:
         self.profile: Profile = load_profile(profile, sets=sets)
         self.profile_arg = profile
@@ -202,13 +268,25 @@ class Supervisor:
         self.env["PYTHONPATH"] = (str(PACKAGE_ROOT) + os.pathsep
                                   + self.env.get("PYTHONPATH", ""))
         self.env.setdefault("PYTHONUNBUFFERED", "1")
+        # Every child ends when this process does (common/lifeline.py).
+        self.env[lifeline.PARENT_PID_ENV] = str(os.getpid())
+        self.max_restarts = max_restarts
+        self.restart_window_s = restart_window_s
+        self.backoff_initial_s = backoff_initial_s
+        self.watchdog_overrides = dict(watchdog_s or {})
+        self.lock = VehicleLock(self.profile.vehicle, lock_dir) if spawn else None
+        #: First child given up, as "<name> failed: ..."; '' while every child is kept.
+        self.failure = ""
+        #: Monotonic time the router child last started (silences before it do not count).
+        self._router_started = 0.0
         self.children: dict[str, Child] = {}
+        #: Heartbeat topic -> the children it proves alive (filled by :meth:`start`).
+        self._beats: dict[str, list[Child]] = {}
         self.rates: dict[str, RateMeter] = {}
         self.mission = MissionTracker()
         self.stop = threading.Event()
         self.bus: Bus | None = None
-        self._router: Router | None = None
-        #: The router process (mtls: a real ``flexhil router`` with the access rules).
+        #: The router process (``flexhil router``; mtls: with the access rules).
         self.router_child: Child | None = None
         self._lock = threading.Lock()
         self.listeners: list[Callable[[str, bytes], None]] = []
@@ -232,17 +310,40 @@ class Supervisor:
             argv += ["--set", s]
         return argv + list(self.extra_args.get(name, []))
 
+    def _new_child(self, name: str, argv: list[str], has_token: bool = True) -> Child:
+        try:
+            spec = REGISTRY.get(name)
+            heartbeat, timeout = spec.heartbeat, spec.watchdog_s
+        except ConfigError:
+            heartbeat, timeout = (), 5.0
+        return Child(name, argv, self.run_dir / "logs" / f"{name}.log",
+                     backoff=Backoff(initial_s=self.backoff_initial_s),
+                     budget=RestartBudget(self.max_restarts, self.restart_window_s),
+                     heartbeat=heartbeat,
+                     watchdog_s=self.watchdog_overrides.get(name, timeout),
+                     has_token=has_token)
+
     def _spawn(self, child: Child) -> None:
         child.log_path.parent.mkdir(parents=True, exist_ok=True)
         logf = child.log_path.open("ab")
         try:
+            # A session of its own: a Ctrl-C at the terminal reaches only the supervisor,
+            # which stops the services in order; the child's life is tied to ours by
+            # common/lifeline.py instead.
             child.proc = subprocess.Popen(child.argv, stdout=logf, stderr=subprocess.STDOUT,
                                           cwd=self.cwd, env=self.env,
                                           start_new_session=True)
         finally:
             logf.close()
-        child.backoff.started(time.monotonic())
+        now = time.monotonic()
+        child.backoff.started(now)
         child.restart_at = None
+        child.started_at = now
+        child.token_seen = False
+        child.token_lost_at = None
+        child.last_beat = None
+        if child is self.router_child:
+            self._router_started = now
         log.info("started %s (pid %d)", child.name, child.proc.pid)
 
     def _client_zenoh(self) -> ZenohConfig:
@@ -253,17 +354,14 @@ class Supervisor:
                              "supervisor")
 
     def _start_router(self) -> None:
-        """Plain: the router in-process.  mtls: ``flexhil router`` as a child process, whose
-        log (``logs/router.log``) reports every access denial."""
-        if not self.secure:
-            self._router = Router([self.router_listen])
-            self._router.__enter__()
-            return
+        """``flexhil router`` as a supervised child (restarted like a service when it dies);
+        under mtls with the access rules, its log (``logs/router.log``) reporting every
+        denial."""
         argv = [sys.executable, "-m", "services.cli", "router", "--profile", self.profile_arg,
                 "--listen", self.router_listen, "--log-level", "INFO"]
         for s in self.sets:
             argv += ["--set", s]
-        self.router_child = Child("router", argv, self.run_dir / "logs" / "router.log")
+        self.router_child = self._new_child("router", argv, has_token=False)
         self._spawn(self.router_child)
 
     def _open_bus(self, timeout_s: float = 30.0) -> Bus:
@@ -289,6 +387,9 @@ class Supervisor:
         services to watch.
         """
         if self.spawn:
+            assert self.lock is not None
+            # First: a refused second supervisor must not have started anything.
+            self.lock.acquire()
             self.run_dir.mkdir(parents=True, exist_ok=True)  # the router child's log is there
             self._start_router()
         self.bus = self._open_bus()
@@ -298,8 +399,10 @@ class Supervisor:
         for name in self.names:
             # Registered before the liveliness subscription, whose history reports the
             # tokens of services that are already up.
-            self.children[name] = Child(name, self._argv(name) if self.spawn else [],
-                                        self.run_dir / "logs" / f"{name}.log")
+            self.children[name] = self._new_child(name, self._argv(name) if self.spawn else [])
+        for child in self.children.values():
+            for topic in child.heartbeat:
+                self._beats.setdefault(topic, []).append(child)
         self.bus.on_liveliness(self._on_liveliness)
         self.bus.subscribe_raw(self._on_traffic)
         if self.record_path is not None:
@@ -404,14 +507,20 @@ class Supervisor:
                 child._seen_gone = False
             elif not alive and child.alive:
                 child._seen_gone = True
-                if not self.spawn and not self.stop.is_set():
+                child.token_lost_at = time.monotonic()
+                if not self.stop.is_set():
                     log.warning("%s lost its liveliness token", service)
+            if alive:
+                child.token_seen = True
+                child.token_lost_at = None
             child.alive = alive
 
     def _on_traffic(self, topic: str, payload: bytes) -> None:
         now = time.monotonic()
         with self._lock:
             self.rates.setdefault(topic, RateMeter()).tick(now)
+            for child in self._beats.get(topic, ()):
+                child.last_beat = now
         if topic == "onboard/state":
             try:
                 st = decode(payload, OnboardState)
@@ -439,7 +548,7 @@ class Supervisor:
     def wait_all_alive(self, timeout_s: float | None = None) -> bool:
         """Wait until every service's liveliness token is up (or the deadline)."""
         deadline = time.monotonic() + (timeout_s or self.start_timeout_s)
-        while time.monotonic() < deadline and not self.stop.is_set():
+        while time.monotonic() < deadline and not self.stop.is_set() and not self.failure:
             self.poll()
             with self._lock:
                 if all(c.alive for c in self.children.values()):
@@ -447,13 +556,26 @@ class Supervisor:
             time.sleep(0.1)
         return False
 
+    def supervised(self) -> list[Child]:
+        """The children this supervisor keeps running: the router first, then the services."""
+        head = [self.router_child] if self.router_child is not None else []
+        return [*head, *self.children.values()]
+
     def poll(self) -> None:
-        """Reap dead services and restart them when their backoff has passed."""
+        """Kill hung children, reap dead ones, and restart them when their backoff has passed
+        (or give them up when they have used their restart budget)."""
         if not self.spawn:
             return
         now = time.monotonic()
-        for child in self.children.values():
+        for child in self.supervised():
             child.scan_log()
+            if child.failed:
+                continue
+            if not self.stop.is_set():
+                with self._lock:
+                    why = child.hung(now, self._router_started)
+                if why:
+                    self._kill_hung(child, why)
             if child.proc is not None and child.proc.poll() is not None and \
                     child.restart_at is None:
                 code = child.proc.returncode
@@ -461,15 +583,42 @@ class Supervisor:
                 child.alive = False
                 if self.stop.is_set():
                     continue
+                child.last_error = child.last_error or f"exited with status {code}"
+                if not child.budget.allow(now):
+                    child.failed = child.budget.verdict()
+                    child.proc = None
+                    log.error("%s %s (last: %s); giving it up", child.name, child.failed,
+                              child.last_error)
+                    self.failure = self.failure or f"{child.name} {child.failed}"
+                    continue
                 delay = child.backoff.next_delay(now)
                 child.restart_at = now + delay
-                child.last_error = child.last_error or f"exited with status {code}"
                 log.warning("%s exited with status %s; restarting in %.1f s", child.name, code,
                             delay)
             if child.restart_at is not None and now >= child.restart_at and \
                     not self.stop.is_set():
                 child.restarts += 1
                 self._spawn(child)
+
+    def _kill_hung(self, child: Child, why: str) -> None:
+        """SIGKILL a hung child's process group; the exit path of :meth:`poll` restarts it.
+
+        SIGKILL, not SIGTERM: a stopped (SIGSTOP) or deadlocked process never runs its
+        handler, and a hang that a stop path could end is not a hang.
+        """
+        assert child.proc is not None
+        child.watchdog_kills += 1
+        child.watchdog_last = f"{why}: killed at {datetime.now(UTC):%H:%M:%S}"
+        child.last_error = f"watchdog: {why}"
+        log.warning("%s (pid %d) looks hung (%s): killing it", child.name, child.proc.pid, why)
+        try:
+            os.killpg(child.proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        try:
+            child.proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            log.error("%s (pid %d) survived SIGKILL for 5 s", child.name, child.proc.pid)
 
     def restarts_of(self, child: Child) -> int:
         """Restarts of a service: by this supervisor, or seen as its token coming back."""
@@ -496,6 +645,8 @@ class Supervisor:
                 break
             if self.mission.collision:
                 return False  # a contact during take-off: the caller ends the mission
+            if self.failure:
+                return False  # a child given up: the caller lands and ends the mission
             if self.mission.last_state in ("DISARMED", "LANDED", "") and \
                     time.monotonic() >= next_send:
                 self.send("takeoff", alt)
@@ -509,14 +660,20 @@ class Supervisor:
         return True
 
     def status(self) -> list[Status]:
+        """One row per supervised child (the router first), for the live table."""
         now = time.monotonic()
         with self._lock:
             rates = {t: m.rate_hz(now) for t, m in self.rates.items()}
             rows = []
-            for c in self.children.values():
-                rows.append(Status(c.name, c.running() or (not self.spawn and c.alive), c.alive,
-                                   self.restarts_of(c), _rates_of(c.name, rates),
-                                   c.last_error))
+            for c in self.supervised():
+                running = c.running() or (not self.spawn and c.alive)
+                # The router has no token: its process running is all there is to see.
+                alive = c.alive if c.has_token else running
+                rows.append(Status(c.name, running, alive, self.restarts_of(c),
+                                   _rates_of(c.name, rates), c.last_error,
+                                   _state_of(c, running, alive, now),
+                                   f"{c.watchdog_kills}x: {c.watchdog_last}"
+                                   if c.watchdog_kills else ""))
         return rows
 
     # ------------------------------------------------------------------ shutdown
@@ -538,6 +695,9 @@ class Supervisor:
         for child in self.children.values():
             if child.proc is None:
                 continue
+            if child.hung(time.monotonic(), self._router_started):
+                # A stopped process never runs its SIGTERM handler: waiting would only delay.
+                deadline = time.monotonic()
             try:
                 child.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
@@ -556,13 +716,12 @@ class Supervisor:
         # the run directory is written.
 
     def close(self) -> None:
-        """Close the bus (its liveliness token goes) and the in-process router; idempotent."""
+        """Close the bus (its liveliness token goes), stop the router child and release the
+        vehicle's lock; idempotent."""
+        self.stop.set()  # no restart of the router from here on
         if self.bus is not None:
             self.bus.close()
             self.bus = None
-        if self._router is not None:
-            self._router.__exit__(None, None, None)
-            self._router = None
         rc = self.router_child
         if rc is not None and rc.proc is not None and rc.running():
             try:
@@ -573,6 +732,23 @@ class Supervisor:
             except subprocess.TimeoutExpired:
                 os.killpg(rc.proc.pid, signal.SIGKILL)
                 rc.proc.wait(timeout=5)
+        if self.lock is not None:
+            # Last: a next supervisor may start only once nothing of this one runs.
+            self.lock.release()
+
+
+def _state_of(c: Child, running: bool, alive: bool, now: float) -> str:
+    if c.failed:
+        return c.failed
+    if c.restart_at is not None:
+        return f"restarting in {max(0.0, c.restart_at - now):.1f} s"
+    if alive:
+        return "alive"
+    if running:
+        if c.token_lost_at is not None:
+            return f"token lost {now - c.token_lost_at:.0f} s ago"
+        return "starting"
+    return "down"
 
 
 def _rates_of(service: str, rates: dict[str, float]) -> dict[str, float]:

@@ -16,4 +16,5 @@ SPEC = ServiceSpec(
     publishes=("clock", "pose/truth", "imu", "scan", "event/collision"),
     subscribes=POSES,
     hosts=("ground",),
+    heartbeat=("clock", "pose/truth"),
 )

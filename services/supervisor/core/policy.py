@@ -1,4 +1,5 @@
-"""Restart backoff, message-rate meters and mission tracking: plain logic, no processes."""
+"""Restart backoff and budget, message-rate meters and mission tracking: plain logic, no
+processes."""
 
 from __future__ import annotations
 
@@ -35,6 +36,34 @@ class Backoff:
     @property
     def failures(self) -> int:
         return self._failures
+
+
+@dataclass
+class RestartBudget:
+    """At most ``max_restarts`` restarts of one service within ``window_s`` seconds.
+
+    A service that crashes (or hangs) again and again would otherwise be restarted forever,
+    with the mission flying on a system that does not work.  :meth:`allow` is asked before
+    each restart: False means the service has used its budget and should be given up,
+    with :meth:`verdict` as its final state.
+    """
+
+    max_restarts: int = 5
+    window_s: float = 60.0
+    _times: deque[float] = field(default_factory=deque)
+
+    def allow(self, now: float) -> bool:
+        """Whether one more restart at ``now`` is within the budget (recorded if so)."""
+        while self._times and self._times[0] <= now - self.window_s:
+            self._times.popleft()
+        if len(self._times) >= self.max_restarts:
+            return False
+        self._times.append(now)
+        return True
+
+    def verdict(self) -> str:
+        """The final state of a service that ran out of restarts."""
+        return f"failed: restarted {self.max_restarts} times in {self.window_s:.0f} s"
 
 
 @dataclass
