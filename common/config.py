@@ -57,7 +57,8 @@ _ENV_RESERVED = {"FLEXHIL_PROFILE_DIR", "FLEXHIL_LOG_LEVEL", "FLEXHIL_RUNS_DIR",
                  "FLEXHIL_EXIT_WITH", "FLEXHIL_SPEED", "FLEXHIL_UID", "FLEXHIL_GID",
                  # The supervisor's lock directory and its children's lifeline
                  # (services/supervisor/lock.py, common/lifeline.py).
-                 "FLEXHIL_RUNTIME_DIR", "FLEXHIL_PARENT_PID", "FLEXHIL_ORPHAN_GRACE_S"}
+                 "FLEXHIL_RUNTIME_DIR", "FLEXHIL_PARENT_PID", "FLEXHIL_ORPHAN_GRACE_S",
+                 "FLEXHIL_ORPHAN_DELAY_S"}
 
 __all__ = ["Host"]
 

@@ -11,12 +11,16 @@ thing by the ``flexhil`` entry point, then
 
 - asks the kernel for SIGTERM when the parent dies (``PR_SET_PDEATHSIG``), so the service's own
   stop path runs at once (the onboard's commands a land);
+- or, with ``$FLEXHIL_ORPHAN_DELAY_S`` set, stops that much later instead: the supervisor gives
+  every child but the onboard a delay, so the simulated autopilot (the world, labsim) still
+  answers the onboard's final land, as the supervisor's own shutdown stops the vehicle side
+  first;
 - exits at once if the parent is already gone (it died while this process was starting, before
   the request could be made);
 - watches ``getppid()`` in a thread: once orphaned, it sends SIGTERM itself (the death signal
   is tied to the parent *thread* that forked, so it is a backstop here, not the only
-  mechanism) and ends the process ``grace_s`` later whatever the stop path is doing, so
-  nothing outlives the supervisor by more than about two seconds.
+  mechanism) and ends the process ``grace_s`` after it saw the parent go, whatever the stop
+  path is doing, so nothing outlives the supervisor by more than about two seconds.
 
 A process stopped with SIGSTOP, or one holding the GIL in a tight loop, cannot run this
 thread; only the kernel's SIGTERM reaches the former once it is continued.
@@ -41,6 +45,8 @@ PARENT_PID_ENV = "FLEXHIL_PARENT_PID"
 #: Seconds an orphaned child may spend in its stop path before it is ended.
 GRACE_ENV = "FLEXHIL_ORPHAN_GRACE_S"
 DEFAULT_GRACE_S = 1.5
+#: Seconds an orphaned child waits before it starts stopping (0: at once, by the kernel).
+DELAY_ENV = "FLEXHIL_ORPHAN_DELAY_S"
 #: Exit status of a child that ended because its supervisor had gone.
 ORPHAN_EXIT = 70
 _PR_SET_PDEATHSIG = 1
@@ -84,25 +90,31 @@ def bind_to_parent(env: MutableMapping[str, str] | None = None) -> bool:
     env = os.environ if env is None else env
     raw = env.pop(PARENT_PID_ENV, "").strip()
     grace_raw = env.pop(GRACE_ENV, "").strip()
+    delay_raw = env.pop(DELAY_ENV, "").strip()
     if not raw:
         return False
     parent = int(raw)
     grace_s = float(grace_raw) if grace_raw else DEFAULT_GRACE_S
-    set_parent_death_signal(signal.SIGTERM)
+    delay_s = min(float(delay_raw), grace_s) if delay_raw else 0.0
+    if delay_s <= 0:
+        set_parent_death_signal(signal.SIGTERM)
     if os.getppid() != parent:
         # The supervisor died between starting us and this call: nothing will stop us later.
         os._exit(ORPHAN_EXIT)
-    threading.Thread(target=_watch, args=(parent, grace_s), daemon=True,
+    threading.Thread(target=_watch, args=(parent, delay_s, grace_s), daemon=True,
                      name="lifeline").start()
     return True
 
 
-def _watch(parent: int, grace_s: float) -> None:
+def _watch(parent: int, delay_s: float, grace_s: float) -> None:
     while os.getppid() == parent:
         time.sleep(_POLL_S)
-    log.warning("supervisor (pid %d) is gone: stopping within %.1f s", parent, grace_s)
+    gone = time.monotonic()
+    log.warning("supervisor (pid %d) is gone: stopping in %.1f s, ending in %.1f s", parent,
+                delay_s, grace_s)
+    time.sleep(delay_s)
     os.kill(os.getpid(), signal.SIGTERM)
-    time.sleep(grace_s)
+    time.sleep(max(0.0, gone + grace_s - time.monotonic()))
     log.error("still running %.1f s after the supervisor went: exiting", grace_s)
     logging.shutdown()
     os._exit(ORPHAN_EXIT)

@@ -52,6 +52,12 @@ PACKAGE_ROOT = Path(__file__).resolve().parents[2]
 #: Start order: the registry's (producers before consumers, the vehicle side last).
 START_ORDER: tuple[str, ...] = REGISTRY.names()
 RUNS_DIR_ENV = "FLEXHIL_RUNS_DIR"
+#: Services stopped first, and waited for, before the rest: the onboard lands the vehicle on
+#: its way out, which needs the autopilot (simulated by the world or labsim) still there.
+STOP_FIRST: tuple[str, ...] = ("onboard",)
+#: How much later than a STOP_FIRST service the others start stopping when this supervisor
+#: dies without a shutdown (common/lifeline.py): time for one COMMAND_ACK of the final land.
+ORPHAN_STOP_DELAY_S = 0.5
 
 
 def run_dir_for(profile_name: str, out: Path | str | None = None,
@@ -326,13 +332,15 @@ class Supervisor:
     def _spawn(self, child: Child) -> None:
         child.log_path.parent.mkdir(parents=True, exist_ok=True)
         logf = child.log_path.open("ab")
+        env = self.env
+        if child.name not in STOP_FIRST:
+            env = {**env, lifeline.DELAY_ENV: str(ORPHAN_STOP_DELAY_S)}
         try:
             # A session of its own: a Ctrl-C at the terminal reaches only the supervisor,
             # which stops the services in order; the child's life is tied to ours by
             # common/lifeline.py instead.
             child.proc = subprocess.Popen(child.argv, stdout=logf, stderr=subprocess.STDOUT,
-                                          cwd=self.cwd, env=self.env,
-                                          start_new_session=True)
+                                          cwd=self.cwd, env=env, start_new_session=True)
         finally:
             logf.close()
         now = time.monotonic()
@@ -679,34 +687,21 @@ class Supervisor:
     # ------------------------------------------------------------------ shutdown
 
     def shutdown(self, grace_s: float = 10.0) -> None:
-        """SIGTERM every service (vehicle side first), then SIGKILL stragglers, then stop the
+        """SIGTERM every service, vehicle side first, then SIGKILL stragglers, then stop the
         recorder (it records to the end) and close the bus.  The recorder's stats are in
-        :attr:`recorder_stats`."""
+        :attr:`recorder_stats`.
+
+        The :data:`STOP_FIRST` services (the onboard) are stopped and waited for (up to half of
+        ``grace_s``) before the others: an onboard stopping in flight commands a land, and the
+        autopilot that must acknowledge it is the world's (or labsim's) in simulation.
+        """
         self.stop.set()
-        for name in reversed(self.names if self.spawn else []):
-            child = self.children.get(name)
-            if child and child.running():
-                assert child.proc is not None
-                try:
-                    os.killpg(child.proc.pid, signal.SIGTERM)
-                except ProcessLookupError:
-                    pass
-        deadline = time.monotonic() + grace_s
-        for child in self.children.values():
-            if child.proc is None:
-                continue
-            if child.hung(time.monotonic(), self._router_started):
-                # A stopped process never runs its SIGTERM handler: waiting would only delay.
-                deadline = time.monotonic()
-            try:
-                child.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                log.warning("%s ignored SIGTERM; killing", child.name)
-                try:
-                    os.killpg(child.proc.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-                child.proc.wait(timeout=5)
+        if self.spawn:
+            order = list(reversed(self.names))
+            first = [n for n in order if n in STOP_FIRST]
+            self._terminate([self.children[n] for n in first if n in self.children], grace_s / 2)
+            self._terminate([self.children[n] for n in order if n not in STOP_FIRST
+                             and n in self.children], grace_s)
         self.recorder_stats = self.stop_recorder()
         self.published = self._published_counts()
         if self.spawn:
@@ -714,6 +709,31 @@ class Supervisor:
         # Without spawn the bus stays open until close(): its liveliness token is what the
         # services of a compose run follow (FLEXHIL_EXIT_WITH), and they should stop only once
         # the run directory is written.
+
+    def _terminate(self, children: Sequence[Child], grace_s: float) -> None:
+        """SIGTERM ``children``, wait up to ``grace_s`` for them, SIGKILL the rest."""
+        for child in children:
+            if child.running():
+                assert child.proc is not None
+                try:
+                    os.killpg(child.proc.pid, signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+        deadline = time.monotonic() + grace_s
+        for child in children:
+            if child.proc is None:
+                continue
+            # A stopped or hung process never runs its SIGTERM handler: no point waiting.
+            hung = bool(child.hung(time.monotonic(), self._router_started))
+            try:
+                child.proc.wait(timeout=0.1 if hung else max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                log.warning("%s ignored SIGTERM; killing", child.name)
+                try:
+                    os.killpg(child.proc.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                child.proc.wait(timeout=5)
 
     def close(self) -> None:
         """Close the bus (its liveliness token goes), stop the router child and release the

@@ -249,15 +249,20 @@ def test_sigkilled_supervisor_leaves_no_child_and_the_onboard_lands(tmp_path: Pa
         sup.kill()
         sup.wait(timeout=10)
         t_kill = time.monotonic()
-        time.sleep(2.0)
-        alive = {p for p in kids if not _gone(p)}
-        print(f"children {len(kids)}; survivors 2 s after SIGKILL: {sorted(alive)}")
+        alive = set(kids)
+        while alive and time.monotonic() - t_kill < 2.0:
+            alive = {p for p in alive if not _gone(p)}
+            time.sleep(0.05)
+        print(f"{len(kids)} children; last gone {time.monotonic() - t_kill:.2f} s after the "
+              f"SIGKILL; survivors at 2 s: {sorted(alive)}")
         assert not alive, f"survived the supervisor by 2 s: {alive}"
-        # When did the last one go?  (printed for the record; the assertion is above)
-        print(f"checked {time.monotonic() - t_kill:.2f} s after the kill")
         onboard = (run / "logs" / "onboard.log").read_text(errors="replace")
-        assert "onboard stopping in" in onboard and ": land" in onboard, onboard[-3000:]
+        print("onboard's last lines:\n" + "\n".join(onboard.splitlines()[-6:]))
+        assert "onboard stopping in" in onboard, onboard[-3000:]
+        # What it did from there on: report the land, command it, and nothing else.
         after = onboard.split("onboard stopping in", 1)[1]
+        assert after.split("\n", 1)[0].endswith(": land"), after
+        assert "land accepted" in after or "final land command failed" in after, after
         assert "takeoff" not in after.lower() and "arming" not in after.lower(), after
     finally:
         err.close()
