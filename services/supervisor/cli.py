@@ -72,6 +72,24 @@ def _security_sets(mode: str | None) -> list[str]:
     return [f"security.mode={mode}"]
 
 
+def status_table(sup: Supervisor) -> Table:
+    """The table ``flexhil up`` shows: one row per child (the router first) with its state,
+    publication rates, restarts, what the watchdog did and its last error."""
+    t = Table(title=f"flexhil up — profile {sup.profile.name}, mission: "
+                    f"{sup.mission.last_state or '-'}, coverage "
+                    f"{sup.mission.coverage * 100:.1f} %"
+                    + (f" — [red]{sup.failure}[/]" if sup.failure else ""))
+    for col in ("service", "state", "rates (Hz)", "restarts", "watchdog", "last error"):
+        t.add_column(col)
+    for row in sup.status():
+        colour = ("green" if row.state == "alive" else
+                  "red" if row.state.startswith(("failed", "down")) else "yellow")
+        rates = ", ".join(f"{k} {v:.0f}" for k, v in row.rates.items()) or "-"
+        t.add_row(row.service, f"[{colour}]{row.state}[/]", rates, str(row.restarts),
+                  row.watchdog or "-", row.last_error or "")
+    return t
+
+
 class StatusTableUI:
     """Live status table of ``flexhil up``: each child (the router first), its state, rates,
     restarts, what the watchdog did, its last error."""
@@ -84,18 +102,7 @@ class StatusTableUI:
     def update(self, sup: Supervisor, rec: Recorder) -> None:
         if not self.live:
             return
-        t = Table(title=f"flexhil up — profile {sup.profile.name}, mission: "
-                        f"{sup.mission.last_state or '-'}, coverage "
-                        f"{sup.mission.coverage * 100:.1f} %")
-        for col in ("service", "state", "rates (Hz)", "restarts", "watchdog", "last error"):
-            t.add_column(col)
-        for row in sup.status():
-            colour = ("green" if row.state == "alive" else
-                      "red" if row.state.startswith(("failed", "down")) else "yellow")
-            rates = ", ".join(f"{k} {v:.0f}" for k, v in row.rates.items()) or "-"
-            t.add_row(row.service, f"[{colour}]{row.state}[/]", rates, str(row.restarts),
-                      row.watchdog or "-", row.last_error or "")
-        self.live.update(t)
+        self.live.update(status_table(sup))
 
     def close(self) -> None:
         if self.live:

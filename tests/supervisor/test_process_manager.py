@@ -10,6 +10,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -17,6 +18,7 @@ import pytest
 from tests_support import free_port  # type: ignore[import-not-found]
 
 from common.errors import SupervisorError
+from services.supervisor.cli import status_table
 from services.supervisor.core.policy import RestartBudget
 from services.supervisor.lock import VehicleLock
 from services.supervisor.mission import run_mission
@@ -76,6 +78,14 @@ def _descendants(pid: int) -> set[int]:
                     out.add(k)
                     todo.append(k)
     return out
+
+
+def _table_text(sup: Supervisor) -> str:
+    from rich.console import Console
+
+    con = Console(record=True, width=250, file=open(os.devnull, "w"))  # noqa: SIM115
+    con.print(status_table(sup))
+    return con.export_text()
 
 
 def _kill_all(pids: set[int]) -> None:
@@ -170,6 +180,9 @@ def test_sigstopped_service_is_restarted_by_the_watchdog(tmp_path: Path) -> None
         row = next(r for r in sup.status() if r.service == "world")
         assert row.state == "alive" and row.restarts == 1 and row.watchdog.startswith("1x: ")
         assert next(r for r in sup.status()).service == "router"
+        table = _table_text(sup)  # what `flexhil up` shows
+        assert "watchdog" in table and "1x: no clock, pose/truth for 4 s: killed at" in table, (
+            table)
     finally:
         sup.shutdown()
         if stopped is not None:
@@ -190,6 +203,7 @@ def test_crash_looping_service_ends_in_the_bounded_final_state(tmp_path: Path) -
     assert world.failed == "failed: restarted 3 times in 60 s"
     row = next(r for r in sup.status() if r.service == "world")
     assert row.state == world.failed and not row.running
+    assert "world failed: restarted 3 times in 60 s" in _table_text(sup)
     # Given up means given up: no further start however long we poll.
     sup.stop.clear()
     t_end = time.monotonic() + 1.0
@@ -220,6 +234,45 @@ def test_killed_router_is_restarted_and_shown(tmp_path: Path) -> None:
         assert (row.service, row.state, row.restarts) == ("router", "alive", 1)
     finally:
         sup.shutdown()
+
+
+@pytest.mark.slow
+def test_service_given_up_in_flight_lands_and_ends_the_mission(tmp_path: Path) -> None:
+    """The mapper SIGKILLed each time it comes up, the vehicle airborne: with a budget of one
+    restart the second death gives it up, and the mission lands and ends ``failed``."""
+    sets = [*_world_sets(), f"services.mapper.params.data_dir={tmp_path / 'mapper'}"]
+    sup = Supervisor("sim", router_listen=_router(), run_dir=tmp_path, sets=sets,
+                     services=["world", "mapper", "onboard"], max_restarts=1,
+                     restart_window_s=60.0, backoff_initial_s=0.1, lock_dir=tmp_path / "locks",
+                     start_timeout_s=180)
+    done = threading.Event()
+    kills: list[int] = []
+
+    def _killer() -> None:
+        deadline = time.monotonic() + 400
+        while not done.is_set() and time.monotonic() < deadline:
+            mapper = sup.children.get("mapper")
+            airborne = sup.mission.last_state in ("HOVER", "FLIGHT")
+            if mapper is not None and airborne and mapper.alive and mapper.proc is not None \
+                    and mapper.proc.pid not in kills and len(kills) < 2:
+                kills.append(mapper.proc.pid)
+                os.kill(mapper.proc.pid, signal.SIGKILL)
+            time.sleep(0.1)
+
+    t = threading.Thread(target=_killer, daemon=True)
+    t.start()
+    try:
+        res = run_mission(sup, tmp_path, max_wall_s=400, until="forever")
+    finally:
+        done.set()
+        t.join(timeout=5)
+    assert len(kills) == 2, kills
+    assert res.outcome == "failed: mapper failed: restarted 1 time in 60 s", (
+        res.outcome, sup.mission.states_seen)
+    # It landed: the land command, not the wall-time limit, ended the flight.
+    assert sup.mission.landed_after_flight, sup.mission.states_seen
+    assert res.summary["failed"] == {"mapper": "failed: restarted 1 time in 60 s"}
+    assert res.summary["restarts"]["mapper"] == 1
 
 
 @pytest.mark.slow

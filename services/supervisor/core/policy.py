@@ -63,7 +63,8 @@ class RestartBudget:
 
     def verdict(self) -> str:
         """The final state of a service that ran out of restarts."""
-        return f"failed: restarted {self.max_restarts} times in {self.window_s:.0f} s"
+        times = "time" if self.max_restarts == 1 else "times"
+        return f"failed: restarted {self.max_restarts} {times} in {self.window_s:.0f} s"
 
 
 @dataclass
