@@ -122,8 +122,10 @@ def run_mission(
                 break
             time.sleep(0.2)
         ui.update(sup, rec)
-        snap = rec.fetch_map(sup.bus) if sup.bus is not None and "mapper" in sup.names \
-            else None
+        mapper = sup.children.get("mapper")
+        # A mapper given up answers no query: asking would only wait out the deadline.
+        snap = rec.fetch_map(sup.bus) if sup.bus is not None and mapper is not None \
+            and not mapper.failed else None
         if snap is not None and sup.bus is not None:
             # Tells a replay which of the recorded scans the saved map.bt holds
             # (services/mapper/replay.py).

@@ -151,6 +151,8 @@ class Recorder:
                     log.warning("no map snapshot: %s", exc)
                     return None
                 log.info("map snapshot not there yet (%s): asking again", exc)
+                # With no mapper at all the get returns at once: do not spin on it.
+                time.sleep(0.5)
         (self.run_dir / "map.bt").write_bytes(snap.bt)
         return snap
 
