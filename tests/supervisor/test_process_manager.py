@@ -189,6 +189,37 @@ def test_sigstopped_service_is_restarted_by_the_watchdog(tmp_path: Path) -> None
             _kill_all({stopped})
 
 
+@pytest.mark.slow
+def test_sigstopped_service_without_heartbeat_is_restarted_when_its_token_goes(
+        tmp_path: Path) -> None:
+    """The mapper publishes only what its input asks for, so only its token is watched: the
+    router drops a frozen session's token when its lease (10 s) expires."""
+    timeout_s, lease_s = 2.0, 10.0
+    sets = [*_world_sets(), f"services.mapper.params.data_dir={tmp_path / 'mapper'}"]
+    sup = Supervisor("sim", router_listen=_router(), run_dir=tmp_path, sets=sets,
+                     services=["mapper"], drive_mission=False,
+                     watchdog_s={"mapper": timeout_s}, lock_dir=tmp_path / "locks")
+    stopped: int | None = None
+    try:
+        sup.start()
+        mapper = sup.children["mapper"]
+        assert sup.wait_all_alive(120), mapper.last_error
+        stopped = mapper.proc.pid  # type: ignore[union-attr]
+        os.kill(stopped, signal.SIGSTOP)
+        t_stop = time.monotonic()
+        _wait(lambda: mapper.watchdog_kills == 1, lease_s + timeout_s + 20, "watchdog kill",
+              sup)
+        took = time.monotonic() - t_stop
+        print(f"SIGSTOP -> token gone -> watchdog kill: {took:.2f} s (timeout {timeout_s} s)")
+        assert took >= timeout_s, took
+        assert "liveliness token gone" in mapper.watchdog_last, mapper.watchdog_last
+        _wait(lambda: mapper.restarts == 1 and mapper.alive, 120, "mapper back", sup)
+    finally:
+        sup.shutdown()
+        if stopped is not None:
+            _kill_all({stopped})
+
+
 def test_crash_looping_service_ends_in_the_bounded_final_state(tmp_path: Path) -> None:
     sup = Supervisor("sim", router_listen=_router(), run_dir=tmp_path, sets=_world_sets(),
                      services=["world"], extra_args={"world": ["--no-such-option"]},
