@@ -120,8 +120,7 @@ class Child:
     #: Hangs the watchdog ended, and what it saw the last time.
     watchdog_kills: int = 0
     watchdog_last: str = ""
-    #: Watch state of the current process: start, token seen/lost, last heartbeat sample.
-    started_at: float = 0.0
+    #: Watch state of the current process: token seen/lost, last heartbeat sample.
     token_seen: bool = False
     token_lost_at: float | None = None
     last_beat: float | None = None
@@ -139,10 +138,12 @@ class Child:
         """
         if not self.running():
             return ""
-        if self.has_token and self.token_seen and not self.alive and \
-                self.token_lost_at is not None and \
-                now - max(self.token_lost_at, grace_from) > self.watchdog_s:
-            return f"liveliness token gone for {now - self.token_lost_at:.0f} s"
+        # The token counts only without heartbeat samples: while they flow the process is
+        # not hung, whatever a late undeclaration of a previous process's token said.
+        lost = self.token_lost_at
+        if self.has_token and self.token_seen and not self.alive and self.last_beat is None \
+                and lost is not None and now - max(lost, grace_from) > self.watchdog_s:
+            return f"liveliness token gone for {now - lost:.0f} s"
         if self.last_beat is not None and \
                 now - max(self.last_beat, grace_from) > self.watchdog_s:
             return f"no {', '.join(self.heartbeat)} for {now - self.last_beat:.0f} s"
@@ -346,7 +347,6 @@ class Supervisor:
         now = time.monotonic()
         child.backoff.started(now)
         child.restart_at = None
-        child.started_at = now
         child.token_seen = False
         child.token_lost_at = None
         child.last_beat = None
@@ -575,11 +575,13 @@ class Supervisor:
         if not self.spawn:
             return
         now = time.monotonic()
+        # Without a router every token and sample stops: no service is hung for that.
+        router_up = self.router_child is None or self.router_child.running()
         for child in self.supervised():
             child.scan_log()
             if child.failed:
                 continue
-            if not self.stop.is_set():
+            if router_up and not self.stop.is_set():
                 with self._lock:
                     why = child.hung(now, self._router_started)
                 if why:

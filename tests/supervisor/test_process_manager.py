@@ -22,7 +22,7 @@ from services.supervisor.cli import status_table
 from services.supervisor.core.policy import RestartBudget
 from services.supervisor.lock import VehicleLock
 from services.supervisor.mission import run_mission
-from services.supervisor.supervisor import Supervisor
+from services.supervisor.supervisor import Child, Supervisor
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -105,6 +105,34 @@ def test_restart_budget_counts_within_its_window() -> None:
     assert not b.allow(3.0)  # a 4th within 60 s
     assert b.allow(60.5)  # the first has left the window
     assert b.verdict() == "failed: restarted 3 times in 60 s"
+
+
+class _Running:
+    """Stands for a live Popen."""
+
+    pid = 1
+
+    def poll(self) -> None:
+        return None
+
+
+def test_hung_needs_a_silence_longer_than_the_timeout_after_the_router_start() -> None:
+    c = Child("world", [], Path("/dev/null"), proc=_Running(),  # type: ignore[arg-type]
+              heartbeat=("clock",), watchdog_s=5.0)
+    assert c.hung(100.0) == ""  # no heartbeat seen yet: still starting
+    c.last_beat = 100.0
+    assert c.hung(105.0) == ""
+    assert c.hung(105.5) == "no clock for 6 s"
+    assert c.hung(105.5, grace_from=103.0) == ""  # the router restarted at 103
+    # A token gone while heartbeats flow is not a hang (a late undeclaration).
+    c.token_seen, c.alive, c.token_lost_at, c.last_beat = True, False, 90.0, 104.0
+    assert c.hung(106.0) == ""
+    quiet = Child("mapper", [], Path("/dev/null"), proc=_Running(),  # type: ignore[arg-type]
+                  watchdog_s=2.0)
+    quiet.token_seen, quiet.alive, quiet.token_lost_at = True, False, 10.0
+    assert quiet.hung(11.0) == "" and quiet.hung(12.5) == "liveliness token gone for 2 s"
+    quiet.proc = None
+    assert quiet.hung(50.0) == ""  # not running: the exit path handles it
 
 
 def test_vehicle_lock_is_exclusive_names_the_holder_and_dies_with_it(tmp_path: Path) -> None:
