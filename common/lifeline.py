@@ -17,10 +17,12 @@ thing by the ``flexhil`` entry point, then
   first;
 - exits at once if the parent is already gone (it died while this process was starting, before
   the request could be made);
-- watches ``getppid()`` in a thread: once orphaned, it sends SIGTERM itself (the death signal
-  is tied to the parent *thread* that forked, so it is a backstop here, not the only
-  mechanism) and ends the process ``grace_s`` after it saw the parent go, whatever the stop
-  path is doing, so nothing outlives the supervisor by more than about two seconds.
+- watches ``getppid()`` in a thread: once orphaned, it arms a kernel timer whose SIGALRM
+  (default action: terminate) ends the process ``grace_s`` later whatever it is doing, then
+  sends SIGTERM itself (the death signal is tied to the parent *thread* that forked, so it is
+  a backstop here, not the only mechanism).  A timer, not ``os._exit`` from the thread: a
+  process stuck in interpreter finalization (a Zenoh session's teardown) never schedules a
+  daemon thread again.  So nothing outlives the supervisor by much more than ``grace_s`` (1.2 s).
 
 A process stopped with SIGSTOP, or one holding the GIL in a tight loop, cannot run this
 thread; only the kernel's SIGTERM reaches the former once it is continued.
@@ -44,13 +46,13 @@ log = logging.getLogger(__name__)
 PARENT_PID_ENV = "FLEXHIL_PARENT_PID"
 #: Seconds an orphaned child may spend in its stop path before it is ended.
 GRACE_ENV = "FLEXHIL_ORPHAN_GRACE_S"
-DEFAULT_GRACE_S = 1.5
+DEFAULT_GRACE_S = 1.2
 #: Seconds an orphaned child waits before it starts stopping (0: at once, by the kernel).
 DELAY_ENV = "FLEXHIL_ORPHAN_DELAY_S"
-#: Exit status of a child that ended because its supervisor had gone.
+#: Exit status of a child that started after its supervisor had gone.
 ORPHAN_EXIT = 70
 _PR_SET_PDEATHSIG = 1
-_POLL_S = 0.1
+_POLL_S = 0.05
 
 
 def set_parent_death_signal(sig: int = signal.SIGTERM) -> bool:
@@ -98,6 +100,8 @@ def bind_to_parent(env: MutableMapping[str, str] | None = None) -> bool:
     delay_s = min(float(delay_raw), grace_s) if delay_raw else 0.0
     if delay_s <= 0:
         set_parent_death_signal(signal.SIGTERM)
+    # The timer's end must terminate, not run a Python handler that needs the interpreter.
+    signal.signal(signal.SIGALRM, signal.SIG_DFL)
     if os.getppid() != parent:
         # The supervisor died between starting us and this call: nothing will stop us later.
         os._exit(ORPHAN_EXIT)
@@ -109,12 +113,8 @@ def bind_to_parent(env: MutableMapping[str, str] | None = None) -> bool:
 def _watch(parent: int, delay_s: float, grace_s: float) -> None:
     while os.getppid() == parent:
         time.sleep(_POLL_S)
-    gone = time.monotonic()
+    signal.setitimer(signal.ITIMER_REAL, grace_s)
     log.warning("supervisor (pid %d) is gone: stopping in %.1f s, ending in %.1f s", parent,
                 delay_s, grace_s)
     time.sleep(delay_s)
     os.kill(os.getpid(), signal.SIGTERM)
-    time.sleep(max(0.0, gone + grace_s - time.monotonic()))
-    log.error("still running %.1f s after the supervisor went: exiting", grace_s)
-    logging.shutdown()
-    os._exit(ORPHAN_EXIT)

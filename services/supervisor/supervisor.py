@@ -57,7 +57,7 @@ RUNS_DIR_ENV = "FLEXHIL_RUNS_DIR"
 STOP_FIRST: tuple[str, ...] = ("onboard",)
 #: How much later than a STOP_FIRST service the others start stopping when this supervisor
 #: dies without a shutdown (common/lifeline.py): time for one COMMAND_ACK of the final land.
-ORPHAN_STOP_DELAY_S = 0.5
+ORPHAN_STOP_DELAY_S = 0.3
 
 
 def run_dir_for(profile_name: str, out: Path | str | None = None,

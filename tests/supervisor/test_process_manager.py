@@ -88,6 +88,15 @@ def _table_text(sup: Supervisor) -> str:
     return con.export_text()
 
 
+def _name(pid: int) -> str:
+    """The service a ``python -m services.cli <name> ...`` process runs."""
+    try:
+        argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+        return argv[argv.index(b"services.cli") + 1].decode()
+    except (OSError, ValueError, IndexError):
+        return str(pid)
+
+
 def _kill_all(pids: set[int]) -> None:
     for pid in pids:
         try:
@@ -358,15 +367,17 @@ def test_sigkilled_supervisor_leaves_no_child_and_the_onboard_lands(tmp_path: Pa
         time.sleep(1.0)  # flying on, past the start command
         kids = _descendants(sup.pid)
         assert len(kids) >= 3, kids  # router, world, onboard
+        names = {p: _name(p) for p in kids}
         sup.kill()
-        sup.wait(timeout=10)
         t_kill = time.monotonic()
-        alive = set(kids)
+        alive, went = set(kids), {}
         while alive and time.monotonic() - t_kill < 2.0:
-            alive = {p for p in alive if not _gone(p)}
-            time.sleep(0.05)
-        print(f"{len(kids)} children; last gone {time.monotonic() - t_kill:.2f} s after the "
-              f"SIGKILL; survivors at 2 s: {sorted(alive)}")
+            for p in [p for p in alive if _gone(p)]:
+                went[names[p]] = round(time.monotonic() - t_kill, 2)
+                alive.discard(p)
+            time.sleep(0.02)
+        print(f"{len(kids)} children, gone after (s): {went}; survivors at 2 s: "
+              f"{[names[p] for p in alive]}")
         assert not alive, f"survived the supervisor by 2 s: {alive}"
         onboard = (run / "logs" / "onboard.log").read_text(errors="replace")
         print("onboard's last lines:\n" + "\n".join(onboard.splitlines()[-6:]))
