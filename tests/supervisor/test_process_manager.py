@@ -38,6 +38,12 @@ def _world_sets() -> list[str]:
             f"services.onboard.params.connection=udpin:127.0.0.1:{remote}"]
 
 
+#: No planner runs in these tests, so no ``path/local``: the onboard's ground-link failsafe
+#: (hold after 5 s, land after 15 s without ground traffic) is off, and any landing is ours.
+NO_GROUND_FAILSAFE = ["services.onboard.params.ground_hold_timeout_s=0",
+                      "services.onboard.params.ground_land_timeout_s=0"]
+
+
 def _router() -> str:
     return f"tcp/127.0.0.1:{free_port('tcp')}"
 
@@ -308,7 +314,8 @@ def test_killed_router_is_restarted_and_shown(tmp_path: Path) -> None:
 def test_service_given_up_in_flight_lands_and_ends_the_mission(tmp_path: Path) -> None:
     """The mapper SIGKILLed each time it comes up, the vehicle airborne: with a budget of one
     restart the second death gives it up, and the mission lands and ends ``failed``."""
-    sets = [*_world_sets(), f"services.mapper.params.data_dir={tmp_path / 'mapper'}"]
+    sets = [*_world_sets(), *NO_GROUND_FAILSAFE,
+            f"services.mapper.params.data_dir={tmp_path / 'mapper'}"]
     sup = Supervisor("sim", router_listen=_router(), run_dir=tmp_path, sets=sets,
                      services=["world", "mapper", "onboard"], max_restarts=1,
                      restart_window_s=60.0, backoff_initial_s=0.1, lock_dir=tmp_path / "locks",
@@ -337,8 +344,10 @@ def test_service_given_up_in_flight_lands_and_ends_the_mission(tmp_path: Path) -
     assert len(kills) == 2, kills
     assert res.outcome == "failed: mapper failed: restarted 1 time in 60 s", (
         res.outcome, sup.mission.states_seen)
-    # It landed: the land command, not the wall-time limit, ended the flight.
-    assert sup.mission.landed_after_flight, sup.mission.states_seen
+    # It landed on the supervisor's command (no failsafe of its own), and that ended the run.
+    states = sup.mission.states_seen
+    assert sup.mission.landed_after_flight, states
+    assert "LANDING" in states and not any(s.startswith("FAILSAFE") for s in states), states
     assert res.summary["failed"] == {"mapper": "failed: restarted 1 time in 60 s"}
     assert res.summary["restarts"]["mapper"] == 1
 
@@ -352,7 +361,7 @@ def test_sigkilled_supervisor_leaves_no_child_and_the_onboard_lands(tmp_path: Pa
             _router(), "--run-dir", str(run), "--no-record", "--until", "forever",
             "--log-level", "INFO"]
     # Only what a take-off needs: the simulated vehicle and the onboard.
-    for s in [*_world_sets(), *(f"services.{n}.enabled=false" for n in
+    for s in [*_world_sets(), *NO_GROUND_FAILSAFE, *(f"services.{n}.enabled=false" for n in
                                 ("mapper", "explorer", "global_planner", "local_planner"))]:
         argv += ["--set", s]
     err = (tmp_path / "up.err").open("w")
