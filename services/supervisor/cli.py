@@ -311,8 +311,8 @@ def up(
     console.print(f"mission {res.outcome}; run files in {res.run_dir}")
     _print_recording(res.summary)
     console.print_json(json.dumps({k: res.summary[k] for k in (
-        "coverage", "flight_time_s", "path_length_m", "collisions", "wall_time_s")
-        if k in res.summary}))
+        "coverage", "flight_time_s", "path_length_m", "collisions", "wall_time_s",
+        "restarts", "watchdog", "failed") if k in res.summary}))
     if res.outcome == "collision" or res.outcome.startswith("failed"):
         raise typer.Exit(1)
 
