@@ -224,6 +224,7 @@ def test_sigstopped_service_is_restarted_by_the_watchdog(tmp_path: Path) -> None
         assert row.state == "alive" and row.restarts == 1 and row.watchdog.startswith("1x: ")
         assert next(r for r in sup.status()).service == "router"
         table = _table_text(sup)  # what `flexhil up` shows
+        print(table)
         assert "watchdog" in table and "1x: no clock, pose/truth for 4 s: killed at" in table, (
             table)
     finally:
