@@ -459,12 +459,18 @@ class Router:
         Deadline to open.
     config_file
         A json5 Zenoh config (TLS listener, access rules) to start from.
+    alive_for
+        Declare the liveliness token ``flexhil/<alive_for>/alive/router`` while open: a
+        supervisor watching that vehicle's tokens then sees a hung router as one whose token
+        went (its clients' sessions drop it when the router's lease expires).
     """
 
     def __init__(self, listen: list[str], timeout_s: float = 10.0,
-                 config_file: str | None = None) -> None:
-        self.bus = Bus(ZenohConfig(mode="router", listen=listen, timeout_s=timeout_s,
-                                   config_file=config_file), service=None)
+                 config_file: str | None = None, alive_for: str | None = None) -> None:
+        cfg = ZenohConfig(mode="router", listen=listen, timeout_s=timeout_s,
+                          config_file=config_file)
+        self.bus = (Bus(cfg, vehicle=alive_for, service="router") if alive_for
+                    else Bus(cfg, service=None))
 
     def __enter__(self) -> Router:
         self.bus.open()

@@ -217,6 +217,9 @@ def router(
         "--profile", "-p", help="take the listener and, under security mode mtls, the TLS "
         "material and access rules from this profile (created on first use)")] = None,
     sets: SetOpt = None,
+    alive_for: Annotated[str | None, typer.Option(
+        "--alive-for", help="declare the liveliness token flexhil/VEHICLE/alive/router while "
+        "running (flexhil up's watchdog follows it)")] = None,
     log_level: LogLevelOpt = "INFO",
 ) -> None:
     """Run a Zenoh router (the Python session in router mode) until Ctrl-C/SIGTERM.
@@ -253,7 +256,7 @@ def router(
         audit = zenoh_log.capture(acl_audit=acl)
         stop = threading.Event()
         install_stop_signals(stop)
-        with Router(endpoints, config_file=cfg_file) as r:
+        with Router(endpoints, config_file=cfg_file, alive_for=alive_for) as r:
             # $FLEXHIL_EXIT_WITH: docker-compose.yml's router stops with the mission driver.
             follow_from_env(r.bus, stop)
             err = Console(stderr=True, soft_wrap=True)

@@ -58,6 +58,10 @@ STOP_FIRST: tuple[str, ...] = ("onboard",)
 #: How much later than a STOP_FIRST service the others start stopping when this supervisor
 #: dies without a shutdown (common/lifeline.py): time for one COMMAND_ACK of the final land.
 ORPHAN_STOP_DELAY_S = 0.3
+#: After the router (re)starts, services are not judged for this long: a client whose link
+#: broke retries with a growing delay (the world published again 2.5-7 s after a restart in
+#: tests/supervisor/test_process_manager.py).
+ROUTER_RECONNECT_GRACE_S = 20.0
 
 
 def run_dir_for(profile_name: str, out: Path | str | None = None,
@@ -366,10 +370,11 @@ class Supervisor:
         under mtls with the access rules, its log (``logs/router.log``) reporting every
         denial."""
         argv = [sys.executable, "-m", "services.cli", "router", "--profile", self.profile_arg,
-                "--listen", self.router_listen, "--log-level", "INFO"]
+                "--listen", self.router_listen, "--alive-for", self.profile.vehicle,
+                "--log-level", "INFO"]
         for s in self.sets:
             argv += ["--set", s]
-        self.router_child = self._new_child("router", argv, has_token=False)
+        self.router_child = self._new_child("router", argv)
         self._spawn(self.router_child)
 
     def _open_bus(self, timeout_s: float = 30.0) -> Bus:
@@ -508,6 +513,8 @@ class Supervisor:
             return
         with self._lock:
             child = self.children.get(service)
+            if child is None and service == "router":
+                child = self.router_child
             if child is None:
                 return
             if alive and child._seen_gone:
@@ -575,13 +582,15 @@ class Supervisor:
         if not self.spawn:
             return
         now = time.monotonic()
-        # Without a router every token and sample stops: no service is hung for that.
-        router_up = self.router_child is None or self.router_child.running()
+        rc = self.router_child
+        suspect = self._router_suspect(now)
         for child in self.supervised():
             child.scan_log()
             if child.failed:
                 continue
-            if router_up and not self.stop.is_set():
+            # Services are judged only through a working router: without one every token and
+            # sample stops, and restarting them would not help.  The router is judged alone.
+            if not self.stop.is_set() and (child is rc or not suspect):
                 with self._lock:
                     why = child.hung(now, self._router_started)
                 if why:
@@ -609,6 +618,33 @@ class Supervisor:
                     not self.stop.is_set():
                 child.restarts += 1
                 self._spawn(child)
+
+    def _router_suspect(self, now: float) -> str:
+        """Why the router may be what silences the services ('' if there is no reason).
+
+        Down or restarting; its token gone (our session's lease gave it up); its process
+        stopped; or every service with a heartbeat silent at once (a frozen router does that
+        about 10 s before its lease expires; two services hanging together is less likely).
+        """
+        rc = self.router_child
+        if rc is None:
+            return ""
+        if not rc.running():
+            return "router not running"
+        if rc.restarts and now - self._router_started < ROUTER_RECONNECT_GRACE_S:
+            return "router restarted, clients reconnecting"
+        if rc.token_seen and not rc.alive:
+            return "router token gone"
+        if rc.proc is not None and _process_state(rc.proc.pid) in ("T", "t"):
+            return "router process stopped"
+        with self._lock:
+            beating = [c for c in self.children.values()
+                       if c.running() and c.last_beat is not None]
+            silent = [c for c in beating
+                      if now - max(c.last_beat or 0.0, self._router_started) > c.watchdog_s]
+        if len(beating) >= 2 and len(silent) == len(beating):
+            return "every heartbeat silent"
+        return ""
 
     def _kill_hung(self, child: Child, why: str) -> None:
         """SIGKILL a hung child's process group; the exit path of :meth:`poll` restarts it.
@@ -757,6 +793,16 @@ class Supervisor:
         if self.lock is not None:
             # Last: a next supervisor may start only once nothing of this one runs.
             self.lock.release()
+
+
+def _process_state(pid: int) -> str:
+    """The kernel's one-letter state of ``pid`` (``R``, ``S``, ``T`` stopped, ...), '' if
+    unknown."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return ""
+    return stat.rsplit(")", 1)[-1].split()[0]
 
 
 def _state_of(c: Child, running: bool, alive: bool, now: float) -> str:

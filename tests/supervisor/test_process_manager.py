@@ -302,13 +302,48 @@ def test_killed_router_is_restarted_and_shown(tmp_path: Path) -> None:
         os.kill(old, signal.SIGKILL)
         _wait(lambda: router.restarts == 1 and router.running(), 30, "router restarted", sup)
         # The clients reconnect to the new router: the world's token and clock come back.
-        _wait(lambda: world.alive and (world.last_beat or 0) > sup._router_started, 60,
-              "world back on the restarted router", sup)
+        back = _wait(lambda: world.alive and (world.last_beat or 0) > sup._router_started, 60,
+                     "world back on the restarted router", sup)
+        print(f"router SIGKILLed: world publishing again after {back:.2f} s")
         assert world.restarts == 0 and world.watchdog_kills == 0, world
         row = sup.status()[0]
         assert (row.service, row.state, row.restarts) == ("router", "alive", 1)
     finally:
         sup.shutdown()
+
+
+@pytest.mark.slow
+def test_sigstopped_router_is_restarted_and_no_service_blamed(tmp_path: Path) -> None:
+    """A frozen router silences the world's heartbeat at once; the supervisor asks the router
+    before blaming the world, and restarts the router once its token goes (lease 10 s)."""
+    sup = Supervisor("sim", router_listen=_router(), run_dir=tmp_path, sets=_world_sets(),
+                     services=["world"], drive_mission=False, watchdog_s={"world": 3.0},
+                     lock_dir=tmp_path / "locks")
+    stopped: int | None = None
+    try:
+        sup.start()
+        world = sup.children["world"]
+        router = sup.router_child
+        assert router is not None and router.proc is not None
+        assert sup.wait_all_alive(120), world.last_error
+        _wait(lambda: world.last_beat is not None and router.alive, 60,
+              "world publishing, router token seen", sup)
+        stopped = router.proc.pid
+        os.kill(stopped, signal.SIGSTOP)
+        t_stop = time.monotonic()
+        _wait(lambda: router.watchdog_kills == 1, 40, "router watchdog kill", sup)
+        print(f"SIGSTOP router -> watchdog kill: {time.monotonic() - t_stop:.2f} s")
+        assert "liveliness token gone" in router.watchdog_last, router.watchdog_last
+        assert world.watchdog_kills == 0 and world.restarts == 0, world.watchdog_last
+        back = _wait(lambda: router.restarts == 1 and router.alive and world.alive
+                     and (world.last_beat or 0) > sup._router_started, 90,
+                     "router restarted, world back on it", sup)
+        print(f"router killed by the watchdog: world publishing again after {back:.2f} s")
+        assert world.watchdog_kills == 0 and world.restarts == 0, world.watchdog_last
+    finally:
+        sup.shutdown()
+        if stopped is not None:
+            _kill_all({stopped})
 
 
 @pytest.mark.slow
