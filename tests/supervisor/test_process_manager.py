@@ -302,8 +302,8 @@ def test_killed_router_is_restarted_and_shown(tmp_path: Path) -> None:
         os.kill(old, signal.SIGKILL)
         _wait(lambda: router.restarts == 1 and router.running(), 30, "router restarted", sup)
         # The clients reconnect to the new router: the world's token and clock come back.
-        back = _wait(lambda: world.alive and (world.last_beat or 0) > sup._router_started, 60,
-                     "world back on the restarted router", sup)
+        back = _wait(lambda: world.alive and (world.last_beat or 0) > sup._router_started
+                     and router.alive, 60, "world and the router's token back", sup)
         print(f"router SIGKILLed: world publishing again after {back:.2f} s")
         assert world.restarts == 0 and world.watchdog_kills == 0, world
         row = sup.status()[0]
