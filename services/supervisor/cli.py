@@ -78,7 +78,9 @@ def status_table(sup: Supervisor) -> Table:
     t = Table(title=f"flexhil up — profile {sup.profile.name}, mission: "
                     f"{sup.mission.last_state or '-'}, coverage "
                     f"{sup.mission.coverage * 100:.1f} %"
-                    + (f" — [red]{sup.failure}[/]" if sup.failure else ""))
+                    + (f" — [red]{sup.failure}[/]" if sup.failure else "")
+                    + (f" — watchdog paused: {sup.router_suspect}" if sup.router_suspect
+                       else ""))
     for col in ("service", "state", "rates (Hz)", "restarts", "watchdog", "last error"):
         t.add_column(col)
     for row in sup.status():

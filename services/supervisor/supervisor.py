@@ -290,6 +290,8 @@ class Supervisor:
         self.failure = ""
         #: Monotonic time the router child last started (silences before it do not count).
         self._router_started = 0.0
+        #: Why no service is judged hung right now ('' when they are): see _router_suspect.
+        self.router_suspect = ""
         self.children: dict[str, Child] = {}
         #: Heartbeat topic -> the children it proves alive (filled by :meth:`start`).
         self._beats: dict[str, list[Child]] = {}
@@ -583,7 +585,7 @@ class Supervisor:
             return
         now = time.monotonic()
         rc = self.router_child
-        suspect = self._router_suspect(now)
+        suspect = self.router_suspect = self._router_suspect(now)
         for child in self.supervised():
             child.scan_log()
             if child.failed:

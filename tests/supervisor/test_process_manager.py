@@ -91,7 +91,7 @@ def _table_text(sup: Supervisor) -> str:
 
     con = Console(record=True, width=250, file=open(os.devnull, "w"))  # noqa: SIM115
     con.print(status_table(sup))
-    return con.export_text()
+    return " ".join(con.export_text().split())  # a long title wraps
 
 
 def _name(pid: int) -> str:
@@ -331,6 +331,8 @@ def test_sigstopped_router_is_restarted_and_no_service_blamed(tmp_path: Path) ->
         stopped = router.proc.pid
         os.kill(stopped, signal.SIGSTOP)
         t_stop = time.monotonic()
+        _wait(lambda: sup.router_suspect == "router process stopped", 10, "router suspect", sup)
+        assert "watchdog paused: router process stopped" in _table_text(sup)
         _wait(lambda: router.watchdog_kills == 1, 40, "router watchdog kill", sup)
         print(f"SIGSTOP router -> watchdog kill: {time.monotonic() - t_stop:.2f} s")
         assert "liveliness token gone" in router.watchdog_last, router.watchdog_last
