@@ -90,8 +90,29 @@ def _show_view(sup: Supervisor) -> None:
         console.print(f"live view: [bold]{url}[/]")
 
 
+def status_table(sup: Supervisor) -> Table:
+    """The table ``flexhil up`` shows: one row per child (the router first) with its state,
+    publication rates, restarts, what the watchdog did and its last error."""
+    t = Table(title=f"flexhil up — profile {sup.profile.name}, mission: "
+                    f"{sup.mission.last_state or '-'}, coverage "
+                    f"{sup.mission.coverage * 100:.1f} %"
+                    + (f" — [red]{sup.failure}[/]" if sup.failure else "")
+                    + (f" — watchdog paused: {sup.router_suspect}" if sup.router_suspect
+                       else ""))
+    for col in ("service", "state", "rates (Hz)", "restarts", "watchdog", "last error"):
+        t.add_column(col)
+    for row in sup.status():
+        colour = ("green" if row.state == "alive" else
+                  "red" if row.state.startswith(("failed", "down")) else "yellow")
+        rates = ", ".join(f"{k} {v:.0f}" for k, v in row.rates.items()) or "-"
+        t.add_row(row.service, f"[{colour}]{row.state}[/]", rates, str(row.restarts),
+                  row.watchdog or "-", row.last_error or "")
+    return t
+
+
 class StatusTableUI:
-    """Live status table of ``flexhil up``: service, alive, rates, restarts, last error."""
+    """Live status table of ``flexhil up``: each child (the router first), its state, rates,
+    restarts, what the watchdog did, its last error."""
 
     def __init__(self, enabled: bool) -> None:
         self.live = Live(console=console, refresh_per_second=2) if enabled else None
@@ -102,17 +123,7 @@ class StatusTableUI:
         _show_view(sup)
         if not self.live:
             return
-        t = Table(title=f"flexhil up — profile {sup.profile.name}, mission: "
-                        f"{sup.mission.last_state or '-'}, coverage "
-                        f"{sup.mission.coverage * 100:.1f} %")
-        for col in ("service", "alive", "rates (Hz)", "restarts", "last error"):
-            t.add_column(col)
-        for row in sup.status():
-            alive = "[green]yes[/]" if row.alive else ("[yellow]starting[/]" if row.running
-                                                        else "[red]no[/]")
-            rates = ", ".join(f"{k} {v:.0f}" for k, v in row.rates.items()) or "-"
-            t.add_row(row.service, alive, rates, str(row.restarts), row.last_error or "")
-        self.live.update(t)
+        self.live.update(status_table(sup))
 
     def close(self) -> None:
         if self.live:
@@ -331,9 +342,9 @@ def up(
     console.print(f"mission {res.outcome}; run files in {res.run_dir}")
     _print_recording(res.summary)
     console.print_json(json.dumps({k: res.summary[k] for k in (
-        "coverage", "flight_time_s", "path_length_m", "collisions", "wall_time_s")
-        if k in res.summary}))
-    if res.outcome == "collision":
+        "coverage", "flight_time_s", "path_length_m", "collisions", "wall_time_s",
+        "restarts", "watchdog", "failed") if k in res.summary}))
+    if res.outcome == "collision" or res.outcome.startswith("failed"):
         raise typer.Exit(1)
 
 

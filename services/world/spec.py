@@ -19,4 +19,5 @@ SPEC = ServiceSpec(
     # HIL recordings only: the scans re-cast from the recorded poses (flexhil replay
     # --resimulate, which also rebuilds the map from them).
     replay="services.world.resim:resimulate",
+    heartbeat=("clock", "pose/truth"),
 )
