@@ -5,6 +5,7 @@
 #   Docker engine   the image and compose tests: docker.io (dockerd), docker-compose (the compose
 #                   client, unless `docker compose` works), mmdebstrap (the base image when no
 #                   registry serves python:3.11-slim); dockerd is started when not running.
+#   systemd         systemd-analyze, which checks the onboard's unit (tests/deploy/test_plan.py)
 #   chromium        the live view's browser test (tests/supervisor/test_view.py): Debian's
 #                   package, run headless with SwiftShader's software WebGL
 # `python3 dev.py test` runs this first.  Idempotent: apt only for what is missing, dockerd only
@@ -22,6 +23,7 @@ have setsid /usr/bin/setsid || need+=(util-linux)
 have dockerd /usr/sbin/dockerd || need+=(docker.io)
 have mmdebstrap /usr/bin/mmdebstrap || need+=(mmdebstrap)
 have chromium /usr/bin/chromium || need+=(chromium)
+have systemd-analyze /usr/bin/systemd-analyze || need+=(systemd)
 if ! { docker compose version >/dev/null 2>&1 || command -v docker-compose >/dev/null 2>&1; }; then
   need+=(docker-compose)
 fi
