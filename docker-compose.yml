@@ -87,9 +87,11 @@ services:
       retries: 5
       start_period: 30s
 
+  # In autonomous it stands in for the VLP-16 (packets to the lidar container's published
+  # port 2368) and the flight controller (MAVLink to the onboard) only.
   world:
     <<: *host-network
-    profiles: [sim, sim-slam, hil, hil-slam]
+    profiles: [sim, sim-slam, hil, hil-slam, autonomous]
     command: ["world", "--profile", "${FLEXHIL_PROFILE:-sim}",
               "--connect", "tcp/zenoh-router:7447", "--mode", "client",
               "--speed", "${FLEXHIL_SPEED:-2}"]
@@ -215,6 +217,7 @@ services:
     # The services every profile runs; the mission itself waits for the rest of its profile's.
     depends_on:
       zenoh-router: {condition: service_healthy}
+      world: {condition: service_healthy}
       mapper: {condition: service_healthy}
       explorer: {condition: service_healthy}
       global_planner: {condition: service_healthy}
