@@ -132,15 +132,14 @@ def _stamp_window(stamps: list[float], first: float, last: float) -> tuple[int, 
     """Indexes of the first scan stamped ``first`` and of the next one stamped ``last``
     (``publish_time_s`` is the stamp rounded to the ns: matched to a microsecond)."""
     tol = 1e-6
-    start = next((i for i, t in enumerate(stamps) if abs(t - first) <= tol), None)
-    if start is None:
-        return None
-    end = next((i for i in range(start, len(stamps)) if abs(stamps[i] - last) <= tol), None)
-    if end is None:
+    # Scans are a drop topic: the recorder may have missed the very first (or last) scan the
+    # map holds, so the window is the recorded scans stamped within the span, not only one
+    # that starts on its exact first stamp (the count then says the rebuild is short).
+    start = next((i for i, t in enumerate(stamps) if t >= first - tol), None)
+    if start is None or stamps[start] > last + tol:
         return None
     # Two scans cast at one pose share a stamp: the window ends after the last of them.
-    while end + 1 < len(stamps) and abs(stamps[end + 1] - last) <= tol:
-        end += 1
+    end = max(i for i in range(start, len(stamps)) if stamps[i] <= last + tol)
     return start, end
 
 

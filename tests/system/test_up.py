@@ -124,6 +124,7 @@ def _check_recording(run: Path, summary: dict) -> None:
     # 14 of 762 scans with a full suite beside it.  Every `block` topic must arrive whole.
     from common import topics
 
+    missed_scans = missed.get("scan", 0)
     for name in [t for t in missed if (row := topics.find(t)) and row.qos.congestion == "drop"]:
         assert missed.pop(name) <= max(2, 0.05 * published.get(name, 0)), (name, rec)
     assert missed == {}, rec
@@ -147,12 +148,18 @@ def _check_recording(run: Path, summary: dict) -> None:
     # goal is the same map cell for cell, which tests/supervisor/test_recording.py asserts on a
     # quiet mapper.  Under a loaded full mission the live map was seen to differ from a rebuild
     # in ~210 of 1.4 M cells (issue 17 note: the live map is not yet a pure function of its
-    # scans); here the rebuild must agree on all but 0.1 % of the cells.
+    # scans); here the rebuild must agree on all but 0.1 % of the cells.  Scans are a drop
+    # topic: when the recorder missed one the live map holds, the rebuild must say so
+    # (consistent: false, one scan short) and may differ by that scan's cells (1 %).
     a = {tuple(k): o for k, o in zip(keys_a.tolist(), occ_a.tolist())}
     b = {tuple(k): o for k, o in zip(keys_b.tolist(), occ_b.tolist())}
     cells = set(a) | set(b)
     differ = sum(1 for k in cells if a.get(k) != b.get(k))
-    assert len(cells) > 1000 and differ <= 0.001 * len(cells), (
+    rebuilt = json.loads(res.stdout[res.stdout.index("{"):res.stdout.rindex("}") + 1])
+    short = rebuilt["scans_target"] - rebuilt["scans_inserted"]
+    assert rebuilt["consistent"] == (short == 0) and 0 <= short <= missed_scans, rebuilt
+    bound = 0.001 if short == 0 else 0.01
+    assert len(cells) > 1000 and differ <= bound * len(cells), (
         f"rebuilt map differs from the run's in {differ} of {len(cells)} cells\n"
         + res.stdout[-2000:])
 

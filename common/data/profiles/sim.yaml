@@ -38,5 +38,8 @@ services:
     host: onboard
     # Failsafe timeouts run on sim time, so at --speed K a scheduling hiccup of t wall seconds
     # looks K times longer; these keep the demo robust at K <= 4 on a loaded 2-core machine.
-    # The hil and autonomous profiles keep the tight defaults (0.4 s hold, 2 s land).
-    params: {pose_hold_timeout_s: 1.0, pose_land_timeout_s: 4.0}
+    # The hil and autonomous profiles keep the tight defaults (0.4 s hold, 2 s land).  The
+    # heartbeat timeout counts wall time: the simulated autopilot shares the loaded machine
+    # (or container host) and was seen to miss 3 s of beats while its process was starved
+    # (a compose run in CI); 6 s, as sim-slam.
+    params: {pose_hold_timeout_s: 1.0, pose_land_timeout_s: 4.0, heartbeat_timeout_s: 6.0}
