@@ -103,7 +103,10 @@ def test_delay_then_stall_on_the_onboard_link_holds_and_resumes(tmp_path: Path, 
              f"remote_port: {remote}, name: onboard}}]")
     sets = [f"services.world.params.vehicle.mavlink.links={links}",
             f"services.onboard.params.connection=udpin:127.0.0.1:{remote}",
-            "services.explorer.params.world_size_m=[8.0, 8.0]",
+            # Big enough that the take-off spot does not see it all: the mission must fly (an
+            # 8 x 8 m box was explored from the ground at real time, and the test never saw
+            # FLIGHT).
+            "services.explorer.params.world_size_m=[14.0, 14.0]",
             f"services.mapper.params.data_dir={tmp_path / 'mapper'}",
             f"services.onboard.params.path_timeout_s={PATH_TIMEOUT_S}",
             # The subject is the Zenoh link, not CPU starvation: on a shared 2-core machine the
