@@ -206,10 +206,10 @@ def test_sim_slam_short_mission(tmp_path: Path) -> None:
     assert len(occ) > 100  # the map, built from SLAM's de-skewed, estimate-posed scans
 
 
-def test_hil_short_mission_through_the_lab_stand_in(tmp_path: Path) -> None:
-    run = tmp_path / "hil"
+def _lab_sets(tmp_path: Path) -> list[str]:
+    """A short mission through the lab stand-in on free loopback ports."""
     cmd_port = free_port("udp")
-    sets = [*_mavlink_sets("labsim"),
+    return [*_mavlink_sets("labsim"),
             "services.labsim.params.multicast=false",
             f"services.labsim.params.command_port={cmd_port}",
             "services.labsim.params.data_port=0",
@@ -219,9 +219,12 @@ def test_hil_short_mission_through_the_lab_stand_in(tmp_path: Path) -> None:
             # A corner of the lab with pillar-1 and pillar-2 between the start and the rest.
             "services.explorer.params.world_size_m=[3.5, 4.0]",
             "services.explorer.params.world_center_m=[-2.0, 0.0]",
-            # hil is mtls by default: the material is created on first use, here in tmp.
+            # The hil profiles are mtls by default: the material is created on first use.
             f"security.dir={tmp_path / 'security'}"]
-    res = _up("hil", run, sets, "--max-wall-s", "420")
+
+def test_hil_short_mission_through_the_lab_stand_in(tmp_path: Path) -> None:
+    run = tmp_path / "hil"
+    res = _up("hil", run, _lab_sets(tmp_path), "--max-wall-s", "420")
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:] + _logs(run)
     # The mission went through a real router process with TLS and the access rules on.
     router_log = (run / "logs" / "router.log").read_text()
@@ -252,16 +255,7 @@ def test_hil_slam_short_mission_through_the_lab_stand_in(tmp_path: Path) -> None
     # The twin's LIDAR at the mocap pose, the autopilot's IMU over MAVLink, navigation on
     # SLAM's estimate; mocap is the ground truth it is judged against.
     run = tmp_path / "hil-slam"
-    cmd_port = free_port("udp")
-    sets = [*_mavlink_sets("labsim"),
-            "services.labsim.params.multicast=false",
-            f"services.labsim.params.command_port={cmd_port}",
-            "services.labsim.params.data_port=0",
-            f"services.mocap.params.command_port={cmd_port}",
-            "services.explorer.params.world_size_m=[3.5, 4.0]",
-            "services.explorer.params.world_center_m=[-2.0, 0.0]",
-            f"security.dir={tmp_path / 'security'}"]
-    res = _up("hil-slam", run, sets, "--max-wall-s", "420")
+    res = _up("hil-slam", run, _lab_sets(tmp_path), "--max-wall-s", "420")
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:] + _logs(run)
     summary = json.loads((run / "summary.json").read_text())
     assert summary["outcome"] == "complete", (summary, _logs(run))
