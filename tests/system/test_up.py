@@ -140,7 +140,11 @@ def _check_recording(run: Path, summary: dict) -> None:
     res = subprocess.run([sys.executable, "-m", "services.cli", "replay",
                           str(run / "flight.mcap"), "--only", "mapper", "--out", str(out)],
                          cwd=REPO, capture_output=True, text=True, timeout=600)
-    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    assert "{" in res.stdout, res.stdout[-3000:] + res.stderr[-3000:]
+    rebuilt = json.loads(res.stdout[res.stdout.index("{"):res.stdout.rindex("}") + 1])
+    # Exit 1 says the rebuild cannot equal the live map (the recording lacks scans it held).
+    assert res.returncode == (0 if rebuilt["consistent"] else 1), (
+        res.stdout[-3000:] + res.stderr[-3000:])
     res_a, keys_a, occ_a = bt.decode((run / "map.bt").read_bytes())
     res_b, keys_b, occ_b = bt.decode((out / "map.bt").read_bytes())
     assert res_a == res_b
@@ -155,7 +159,6 @@ def _check_recording(run: Path, summary: dict) -> None:
     b = {tuple(k): o for k, o in zip(keys_b.tolist(), occ_b.tolist())}
     cells = set(a) | set(b)
     differ = sum(1 for k in cells if a.get(k) != b.get(k))
-    rebuilt = json.loads(res.stdout[res.stdout.index("{"):res.stdout.rindex("}") + 1])
     short = rebuilt["scans_target"] - rebuilt["scans_inserted"]
     assert rebuilt["consistent"] == (short == 0) and 0 <= short <= missed_scans, rebuilt
     bound = 0.001 if short == 0 else 0.01
