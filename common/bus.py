@@ -70,6 +70,17 @@ class TopicStats:
     last_rx_wall: float = 0.0
 
 
+def undeclare_quietly(entity: Any) -> None:
+    """Undeclare a Zenoh subscriber, publisher or token (None: nothing), ignoring failures:
+    at shutdown the session may be closing already."""
+    if entity is None:
+        return
+    try:
+        entity.undeclare()
+    except Exception:  # the session may be closing already
+        pass
+
+
 @dataclass
 class BusStats:
     """Counters of every topic on this bus, thread-safe."""
@@ -385,16 +396,8 @@ class Bus:
         session, self._session = self._session, None
         if session is None:
             return
-        for ent in [*self._publishers.values(), *self._entities]:
-            try:
-                ent.undeclare()
-            except Exception:
-                pass
-        if self._token is not None:
-            try:
-                self._token.undeclare()
-            except Exception:
-                pass
+        for ent in [*self._publishers.values(), *self._entities, self._token]:
+            undeclare_quietly(ent)
         self._publishers.clear()
         self._entities.clear()
         try:

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from common import keys, topics
-from common.bus import Bus
+from common.bus import Bus, undeclare_quietly
 from common.codec import decode
 from common.errors import DecodeError
 from services.supervisor.flight import FORMAT_VERSION, FlightWriter
@@ -141,19 +141,11 @@ class FlightRecorder:
         if self.closed:
             return self.stats()
         self.closed = True
-        if self._token is not None:
-            try:
-                self._token.undeclare()
-            except Exception:  # the session may be closing already
-                pass
+        undeclare_quietly(self._token)
         self._stopping.set()
         if self._thread.is_alive():
             self._thread.join(timeout=60.0)
-        if self._sub is not None:
-            try:
-                self._sub.undeclare()
-            except Exception:  # the session may be closing already
-                pass
+        undeclare_quietly(self._sub)
         stats = self.stats()
         self.writer.add_metadata("recorder", {k: json.dumps(v) for k, v in stats.items()})
         self.writer.close()

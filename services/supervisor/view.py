@@ -34,6 +34,7 @@ from urllib.parse import quote
 import numpy as np
 
 from common import keys, topics
+from common.bus import undeclare_quietly
 from common.codec import decode
 from common.errors import BusTimeout, DecodeError, RecordingError, SupervisorError
 from common.messages import MapSnapshot
@@ -390,19 +391,11 @@ class BusFeed:
     def stop(self) -> dict[str, Any]:
         """Stop drawing (what is queued is dropped: a view has no backlog to keep), then draw
         the tiles still waiting, so a saved ``.rrd`` ends with the whole map."""
-        if self._token is not None:
-            try:
-                self._token.undeclare()
-            except Exception:  # the session may be closing already
-                pass
+        undeclare_quietly(self._token)
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(timeout=10.0)
-        if self._sub is not None:
-            try:
-                self._sub.undeclare()
-            except Exception:  # the session may be closing already
-                pass
+        undeclare_quietly(self._sub)
         self.sink.log(self._last_stamp, self.model.flush())
         return self.stats.as_dict(self.model, self.sink)
 
